@@ -1,0 +1,211 @@
+"""The demo: a whole study on one of the benchmark tasks, in-process or as a server with worker processes.
+
+``mboa demo --task cartpole --episodes 15 --workers 2`` starts a server on a temporary SQLite file, creates
+the task's MBOA study, runs two ``mboa worker`` processes against it over HTTP and prints a line per episode.
+``--workers 0`` runs the same study in this process with the optimizer and the environment directly
+(deterministic for a seed). ``--json`` prints one JSON object instead of the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class DemoRecord:
+    returns: list[float] = field(default_factory=list)
+    lengths: list[int] = field(default_factory=list)
+    beta: list[float | None] = field(default_factory=list)
+    ask_seconds: list[float | None] = field(default_factory=list)
+    trials: list[int] = field(default_factory=list)
+
+    def add(self, trial: int, ret: float, length: int, beta: float | None, ask_seconds: float | None) -> None:
+        self.trials.append(trial)
+        self.returns.append(float(ret))
+        self.lengths.append(int(length))
+        self.beta.append(beta)
+        self.ask_seconds.append(ask_seconds)
+
+    @property
+    def best(self) -> float:
+        return max(self.returns) if self.returns else float("nan")
+
+    def as_json(self) -> dict:
+        return {
+            "returns": self.returns,
+            "lengths": self.lengths,
+            "best": self.best,
+            "beta": self.beta,
+            "ask_seconds": self.ask_seconds,
+        }
+
+
+def run_in_process(task_name: str, episodes: int, seed: int, algorithm: str = "mboa", on_episode=None) -> DemoRecord:
+    """The study run sequentially in this process: Optimizer.ask, one episode, Optimizer.tell."""
+    from client.policies import Policy
+    from client.worker import run_episode
+    from service.optimizer import Optimizer
+    from sims import get_task
+
+    task = get_task(task_name)
+    spec = task.preset(name=f"{task_name}-{algorithm}-{seed}", algorithm=algorithm, seed=seed)
+    optimizer = Optimizer(spec)
+    policy = Policy(spec.policy)
+    env = task.make_env()
+    rng = np.random.default_rng([seed, 7])
+    record = DemoRecord()
+    for _ in range(episodes):
+        suggestion = optimizer.ask()
+        ret, trajectory = run_episode(env, policy, suggestion.theta, rng, spec.model.horizon if spec.model else None)
+        optimizer.tell(suggestion.key, ret, trajectory)
+        record.add(suggestion.key, ret, len(trajectory.rewards), suggestion.info.beta, suggestion.info.seconds)
+        if on_episode is not None:
+            on_episode(record)
+    return record
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _mboa_command() -> list[str]:
+    return [sys.executable, "-m", "service.cli"]
+
+
+def run_with_workers(
+    task_name: str, episodes: int, seed: int, algorithm: str, workers: int, on_episode=None
+) -> DemoRecord:
+    """A server process on a temporary SQLite file and ``workers`` worker processes over HTTP."""
+    from client.http import Client
+    from sims import get_task
+
+    task = get_task(task_name)
+    record = DemoRecord()
+    with tempfile.TemporaryDirectory(prefix="mboa-demo-") as tmp:
+        port = _free_port()
+        url = f"http://127.0.0.1:{port}"
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        server = subprocess.Popen(
+            [*_mboa_command(), "serve", "--storage", f"sqlite:///{tmp}/mboa.db", "--http", f"127.0.0.1:{port}"],
+            stdout=subprocess.DEVNULL,
+            stderr=open(os.path.join(tmp, "server.log"), "w"),
+            env=env,
+        )
+        processes = []
+        try:
+            client = Client(url)
+            deadline = time.monotonic() + 60
+            while True:
+                try:
+                    client.health()
+                    break
+                except Exception:
+                    if time.monotonic() > deadline or server.poll() is not None:
+                        raise RuntimeError("the demo server did not start") from None
+                    time.sleep(0.1)
+            name = f"{task_name}-{algorithm}-{seed}"
+            study = client.create_study(task.preset(name=name, algorithm=algorithm, seed=seed, max_trials=episodes))
+            for w in range(workers):
+                processes.append(
+                    subprocess.Popen(
+                        [
+                            *_mboa_command(),
+                            "worker",
+                            "--task",
+                            task_name,
+                            "--study",
+                            name,
+                            "--http",
+                            url,
+                            "--worker-id",
+                            f"demo-worker-{w}",
+                            "--seed",
+                            str(seed * 1000 + w),
+                            "--quiet",
+                        ],
+                        env=env,
+                    )
+                )
+            seen: set[int] = set()
+            while len(seen) < episodes:
+                complete = sorted(study.trials("complete"), key=lambda t: (t.completed_at, t.id))
+                for trial in complete:
+                    if trial.id not in seen:
+                        seen.add(trial.id)
+                        record.add(trial.id, trial.return_, trial.length, trial.beta, trial.ask_seconds)
+                        if on_episode is not None:
+                            on_episode(record)
+                if all(p.poll() is not None for p in processes) and len(seen) < episodes:
+                    if len(study.trials("complete")) == len(seen):
+                        raise RuntimeError("every worker stopped before the study finished")
+                time.sleep(0.2)
+            for p in processes:
+                p.wait(timeout=120)
+            client.close()
+        finally:
+            for p in processes:
+                if p.poll() is None:
+                    p.terminate()
+            server.terminate()
+            server.wait(timeout=30)
+    return record
+
+
+def _print_line(record: DemoRecord) -> None:
+    i = len(record.returns) - 1
+    beta = "-" if record.beta[i] is None else f"{record.beta[i]:.3f}"
+    ask = "-" if record.ask_seconds[i] is None else f"{record.ask_seconds[i]:.3f}"
+    best = max(record.returns)
+    print(
+        f"{i + 1:>7} {record.trials[i]:>6} {record.returns[i]:>10.1f} {record.lengths[i]:>7} {best:>10.1f} "
+        f"{beta:>6} {ask:>8}",
+        flush=True,
+    )
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--task", default="cartpole", help="benchmark task")
+    parser.add_argument("--episodes", type=int, default=15)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--algorithm", choices=["mboa", "boa"], default="mboa")
+    parser.add_argument(
+        "--workers", type=int, default=0, help="worker processes over HTTP (0: run in this process, deterministic)"
+    )
+    parser.add_argument("--json", action="store_true", help="print one JSON object and nothing else")
+
+
+def main(args: argparse.Namespace) -> int:
+    started = time.monotonic()
+    on_episode = None
+    if not args.json:
+        mode = "in-process" if args.workers == 0 else f"server + {args.workers} worker processes over HTTP"
+        print(f"MBOA demo: {args.task}, {args.algorithm}, seed {args.seed}, {args.episodes} episodes, {mode}")
+        print(f"{'episode':>7} {'trial':>6} {'return':>10} {'length':>7} {'best':>10} {'beta':>6} {'ask [s]':>8}")
+        on_episode = _print_line
+    if args.workers == 0:
+        record = run_in_process(args.task, args.episodes, args.seed, args.algorithm, on_episode)
+    else:
+        record = run_with_workers(args.task, args.episodes, args.seed, args.algorithm, args.workers, on_episode)
+    if args.json:
+        print(json.dumps(record.as_json()))
+        return 0
+    asks = [s for s in record.ask_seconds if s is not None]
+    full = [i + 1 for i, n in enumerate(record.lengths) if n >= max(record.lengths)]
+    print(
+        f"summary: {len(record.returns)} episodes, best return {record.best:.1f}, longest episode "
+        f"{max(record.lengths)} steps (first at episode {full[0]}), median ask {np.median(asks):.3f} s, "
+        f"max ask {max(asks):.3f} s, wall {time.monotonic() - started:.1f} s"
+    )
+    return 0

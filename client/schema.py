@@ -1,0 +1,338 @@
+"""The wire contract (DESIGN.md section 3): study specifications, trials, trajectories, requests.
+
+Shared by the server, the workers and the in-process optimizer, like OSS Vizier's ``pyvizier``. A study is
+created from a :class:`StudySpec`, validated here, and never changes afterwards. Every number that comes
+over the wire must be finite; validation errors name the field and the reason.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from client.features import FeatureError, FeatureSet, validate_features
+
+STUDY_NAME_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,63}$"
+WORKER_ID_PATTERN = r"^[A-Za-z0-9_.:-]{1,128}$"
+
+POLICY_SOURCES = ("s",)
+TRANSITION_SOURCES = ("s", "a")
+REWARD_SOURCES = ("s", "a", "s'", "ds")
+TERMINATION_SOURCES = ("s",)
+
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class PolicySpec(_Strict):
+    """A parametric policy family; theta holds one block of ``len(features)`` parameters per action dimension.
+
+    ``linear_gaussian``: a_k = clip(gain * theta_k . phi(s) + noise_std * eps, action_low_k, action_high_k),
+    eps ~ N(0, 1) (paper eq. 19).
+    ``logistic``: a_k = action_values_k[1] with probability sigmoid(gain * theta_k . phi(s)), else
+    action_values_k[0] (paper sections 4.3-4.5).
+    phi is evaluated on the scaled observation s / observation_scale; features may use ``s`` terms only.
+    """
+
+    family: Literal["linear_gaussian", "logistic"]
+    observation_size: int = Field(ge=1, le=1024)
+    observation_scale: list[PositiveFloat] | None = None
+    features: list[str] = Field(min_length=1, max_length=256)
+    gain: PositiveFloat = 1.0
+    action_low: list[FiniteFloat] | None = None
+    action_high: list[FiniteFloat] | None = None
+    noise_std: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
+    action_values: list[tuple[FiniteFloat, FiniteFloat]] | None = None
+
+    @model_validator(mode="after")
+    def _check(self) -> PolicySpec:
+        if self.observation_scale is not None and len(self.observation_scale) != self.observation_size:
+            raise ValueError(
+                f"policy.observation_scale has {len(self.observation_scale)} entries, "
+                f"observation_size is {self.observation_size}"
+            )
+        if self.family == "linear_gaussian":
+            if self.action_low is None or self.action_high is None:
+                raise ValueError("policy: linear_gaussian needs action_low and action_high")
+            if len(self.action_low) != len(self.action_high) or not self.action_low:
+                raise ValueError("policy.action_low and policy.action_high must be non-empty and of equal length")
+            if any(lo >= hi for lo, hi in zip(self.action_low, self.action_high, strict=True)):
+                raise ValueError("policy: every action_low must be below its action_high")
+            if self.action_values is not None:
+                raise ValueError("policy.action_values is for the logistic family; use action_low/action_high")
+        else:
+            if not self.action_values:
+                raise ValueError("policy: logistic needs action_values, one [low, high] pair per action dimension")
+            if self.action_low is not None or self.action_high is not None:
+                raise ValueError("policy.action_low/action_high are for linear_gaussian; use action_values")
+        try:
+            validate_features(self.features, self.observation_size, self.action_size, POLICY_SOURCES)
+        except FeatureError as error:
+            raise ValueError(f"policy.features{error}") from None
+        return self
+
+    @property
+    def action_size(self) -> int:
+        if self.family == "linear_gaussian":
+            return len(self.action_low or [])
+        return len(self.action_values or [])
+
+    @property
+    def n_params(self) -> int:
+        """d, the number of policy parameters; the search space is [-1, 1]^d (paper section 4.1)."""
+        return self.action_size * len(self.features)
+
+
+class TerminationRule(_Strict):
+    """An episode ends on the step whose reached state has ``feature > above`` or ``feature < below``;
+    the reward of that step is ``reward`` (in place of the reward model's prediction)."""
+
+    feature: str
+    above: FiniteFloat | None = None
+    below: FiniteFloat | None = None
+    reward: FiniteFloat = 0.0
+
+    @model_validator(mode="after")
+    def _one_bound(self) -> TerminationRule:
+        if (self.above is None) == (self.below is None):
+            raise ValueError(f"termination rule {self.feature!r}: give exactly one of 'above' and 'below'")
+        return self
+
+
+class ModelSpec(_Strict):
+    """The learned models of MBOA (eq. 18) and how a model rollout (eq. 11) runs.
+
+    The transition model predicts the change of state: s'_i = s_i + w_i . f(s, a); the reward model is
+    r = w_r . g(s, a, s'), fitted on the steps that did not end the episode (their reward is the rule's).
+    """
+
+    transition_features: list[str] = Field(min_length=1, max_length=256)
+    reward_features: list[str] = Field(min_length=1, max_length=256)
+    termination: list[TerminationRule] = Field(default_factory=list, max_length=64)
+    horizon: int = Field(ge=1, le=100_000)
+    horizon_reward: FiniteFloat = 0.0
+    rollouts: int = Field(default=10, ge=1, le=10_000)
+    ridge: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 1e-6
+
+
+class GPSpec(_Strict):
+    """The Gaussian process over returns: the ``se`` kernel of eq. 17 (one length scale) or ``se_ard``.
+
+    ``fit="marginal_likelihood"`` (default) fits signal variance, length scale(s) and noise by eq. 15 with
+    ``restarts`` starting points; ``fit="fixed"`` uses the values given here (variances in return units squared).
+    """
+
+    kernel: Literal["se", "se_ard"] = "se"
+    fit: Literal["marginal_likelihood", "fixed"] = "marginal_likelihood"
+    restarts: int = Field(default=5, ge=1, le=100)
+    signal_variance: PositiveFloat | None = None
+    length_scale: PositiveFloat | list[PositiveFloat] | None = None
+    noise_variance: PositiveFloat | None = None
+
+    @model_validator(mode="after")
+    def _fixed_values(self) -> GPSpec:
+        if self.fit == "fixed" and None in (self.signal_variance, self.length_scale, self.noise_variance):
+            raise ValueError("gp: fit='fixed' needs signal_variance, length_scale and noise_variance")
+        return self
+
+
+class AcquisitionSpec(_Strict):
+    """Expected improvement (eq. 5-6), in log form by default, maximized by DIRECT over [-1, 1]^d."""
+
+    kind: Literal["log_ei", "ei"] = "log_ei"
+    optimizer: Literal["direct"] = "direct"
+    budget: int = Field(default=400, ge=1, le=100_000)
+    locally_biased: bool = True
+
+
+class InitialDesign(_Strict):
+    """How many uniformly random thetas start a study, before expected improvement takes over."""
+
+    n_random: int = Field(default=1, ge=1, le=1000)
+
+
+class StudySpec(_Strict):
+    """Everything a study is: created once, validated, never changed."""
+
+    name: str = Field(pattern=STUDY_NAME_PATTERN)
+    algorithm: Literal["mboa", "boa"] = "mboa"
+    seed: int = Field(default=0, ge=0, le=2**63 - 1)
+    policy: PolicySpec
+    model: ModelSpec | None = None
+    gp: GPSpec = GPSpec()
+    acquisition: AcquisitionSpec = AcquisitionSpec()
+    initial_design: InitialDesign = InitialDesign()
+    max_trials: int | None = Field(default=None, ge=1, le=1_000_000)
+    description: str = Field(default="", max_length=4096)
+
+    @model_validator(mode="after")
+    def _check(self) -> StudySpec:
+        if self.algorithm == "mboa" and self.model is None:
+            raise ValueError("model: an mboa study needs a model section (features, termination, horizon)")
+        if self.gp.kernel == "se" and isinstance(self.gp.length_scale, list) and len(self.gp.length_scale) != 1:
+            raise ValueError("gp.length_scale: the se kernel has one length scale")
+        if (
+            self.gp.kernel == "se_ard"
+            and isinstance(self.gp.length_scale, list)
+            and len(self.gp.length_scale) != self.policy.n_params
+        ):
+            raise ValueError(
+                f"gp.length_scale: se_ard needs one length scale per parameter ({self.policy.n_params})"
+            )
+        if self.model is not None:
+            state_size, action_size = self.policy.observation_size, self.policy.action_size
+            for field, texts, sources in (
+                ("transition_features", self.model.transition_features, TRANSITION_SOURCES),
+                ("reward_features", self.model.reward_features, REWARD_SOURCES),
+                ("termination", [r.feature for r in self.model.termination], TERMINATION_SOURCES),
+            ):
+                try:
+                    validate_features(texts, state_size, action_size, sources)
+                except FeatureError as error:
+                    raise ValueError(f"model.{field}{error}") from None
+        return self
+
+    @property
+    def n_params(self) -> int:
+        return self.policy.n_params
+
+
+class Trajectory(_Strict):
+    """One episode: states (T+1) x S, actions T x A, rewards T, and how it ended.
+
+    ``terminated`` is true when a termination rule ended the episode, false when it ran to the horizon
+    (or was cut short, e.g. by a robot's operator).
+    """
+
+    states: list[list[FiniteFloat]]
+    actions: list[list[FiniteFloat]]
+    rewards: list[FiniteFloat]
+    terminated: bool
+
+    @model_validator(mode="after")
+    def _shapes(self) -> Trajectory:
+        T = len(self.rewards)
+        if len(self.states) != T + 1:
+            raise ValueError(f"trajectory.states has {len(self.states)} rows; with {T} rewards it needs {T + 1}")
+        if len(self.actions) != T:
+            raise ValueError(f"trajectory.actions has {len(self.actions)} rows; with {T} rewards it needs {T}")
+        for field, rows in (("states", self.states), ("actions", self.actions)):
+            widths = {len(row) for row in rows}
+            if len(widths) > 1:
+                raise ValueError(f"trajectory.{field}: rows have different lengths {sorted(widths)}")
+        return self
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(states, actions, rewards) as float64 arrays of shapes (T+1, S), (T, A), (T,)."""
+        states = np.asarray(self.states, dtype=float)
+        actions = np.asarray(self.actions, dtype=float).reshape(len(self.actions), -1)
+        return states, actions, np.asarray(self.rewards, dtype=float)
+
+    @classmethod
+    def from_arrays(cls, states, actions, rewards, terminated: bool) -> Trajectory:
+        actions = np.asarray(actions, dtype=float)
+        return cls(
+            states=np.asarray(states, dtype=float).tolist(),
+            actions=actions.reshape(len(actions), -1).tolist(),
+            rewards=np.asarray(rewards, dtype=float).tolist(),
+            terminated=bool(terminated),
+        )
+
+
+def check_trajectory_fits(spec: StudySpec, trajectory: Trajectory) -> None:
+    """Raise ValueError when a trajectory's shapes do not match the study (S, A, horizon)."""
+    S, A = spec.policy.observation_size, spec.policy.action_size
+    if trajectory.states and len(trajectory.states[0]) != S:
+        raise ValueError(f"trajectory.states rows have {len(trajectory.states[0])} values; the study's states have {S}")
+    if trajectory.actions and len(trajectory.actions[0]) != A:
+        raise ValueError(
+            f"trajectory.actions rows have {len(trajectory.actions[0])} values; the study's actions have {A}"
+        )
+    if spec.model is not None and len(trajectory.rewards) > spec.model.horizon:
+        raise ValueError(
+            f"trajectory has {len(trajectory.rewards)} steps; the study's horizon is {spec.model.horizon}"
+        )
+
+
+def compile_model_features(spec: StudySpec) -> tuple[FeatureSet, FeatureSet, FeatureSet]:
+    """The transition, reward and termination feature sets of an MBOA study."""
+    assert spec.model is not None
+    S, A = spec.policy.observation_size, spec.policy.action_size
+    return (
+        FeatureSet(spec.model.transition_features, S, A, TRANSITION_SOURCES),
+        FeatureSet(spec.model.reward_features, S, A, REWARD_SOURCES),
+        FeatureSet([r.feature for r in spec.model.termination], S, A, TERMINATION_SOURCES),
+    )
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Requests and replies of the service.
+
+TrialState = Literal["running", "complete", "failed", "abandoned"]
+
+
+class AskRequest(_Strict):
+    worker_id: str = Field(default="anonymous", pattern=WORKER_ID_PATTERN)
+    lease_seconds: Annotated[float, Field(gt=0, le=86_400, allow_inf_nan=False)] = 60.0
+
+
+class TellRequest(_Strict):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, populate_by_name=True)
+
+    return_: FiniteFloat = Field(alias="return")
+    trajectory: Trajectory | None = None
+
+
+class FailRequest(_Strict):
+    reason: str = Field(default="", max_length=4096)
+
+
+class Trial(_Strict):
+    """A trial as the service reports it."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+
+    id: int
+    study: str
+    theta: list[float]
+    state: TrialState
+    worker_id: str | None = None
+    lease_deadline: float | None = None
+    return_: float | None = Field(default=None, alias="return")
+    length: int | None = None
+    terminated: bool | None = None
+    created_at: float
+    completed_at: float | None = None
+    requeued_from: int | None = None
+    beta: float | None = None
+    ask_seconds: float | None = None
+    source: str | None = None
+
+    @field_validator("theta")
+    @classmethod
+    def _finite(cls, theta: list[float]) -> list[float]:
+        if not np.all(np.isfinite(theta)):
+            raise ValueError("theta must be finite")
+        return theta
+
+
+class StudySummary(_Strict):
+    name: str
+    algorithm: str
+    n_params: int
+    n_trials: int
+    n_complete: int
+    n_running: int
+    best_return: float | None
+    created_at: float
+    finished: bool
+
+
+class StudyView(StudySummary):
+    spec: StudySpec

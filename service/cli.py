@@ -1,0 +1,54 @@
+"""The ``mboa`` command: ``serve``, ``worker`` and ``demo``.
+
+This is the one module that ties the parts together (the server, the tasks of ``sims`` and the demo of
+``bench``); each subcommand imports its part only when it runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+
+def _serve_arguments(parser: argparse.ArgumentParser) -> None:
+    from service.store import DEFAULT_STORAGE
+
+    parser.add_argument("--storage", default=DEFAULT_STORAGE, help=f"store URL (default {DEFAULT_STORAGE})")
+    parser.add_argument("--http", default="127.0.0.1:8080", metavar="HOST:PORT", help="where to serve HTTP")
+    parser.add_argument("--log-level", default="info")
+
+
+def serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from service.http import create_app
+    from service.store import open_store
+    from service.studies import Studies
+
+    host, _, port = args.http.rpartition(":")
+    if not host or not port.isdigit():
+        print(f"mboa serve: --http must be HOST:PORT, got {args.http!r}", file=sys.stderr)
+        return 2
+    studies = Studies(open_store(args.storage))
+    uvicorn.run(create_app(studies), host=host, port=int(port), log_level=args.log_level)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    from bench import demo
+    from sims import worker
+
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    parser = argparse.ArgumentParser(prog="mboa", description=__doc__.splitlines()[0])
+    commands = parser.add_subparsers(dest="command", required=True)
+    _serve_arguments(commands.add_parser("serve", help="run the optimization server"))
+    worker.add_arguments(commands.add_parser("worker", help="run a benchmark task as a rollout worker"))
+    demo.add_arguments(commands.add_parser("demo", help="run a whole study and print a line per episode"))
+    args = parser.parse_args(argv)
+    handlers = {"serve": serve, "worker": worker.main, "demo": demo.main}
+    return handlers[args.command](args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,203 @@
+"""The HTTP transport: FastAPI routes under /v1 (DESIGN.md section 4). Thin: parse, call studies, serialize.
+
+Errors are JSON ``{"detail": ..., "code": ...}``: 404 ``not_found`` for an unknown study or trial, 409
+``conflict`` (or ``study_finished``) when a request contradicts the stored state, 413 ``too_large`` for a body
+over the limit, 422 for a body that does not validate or does not fit the study. A request that fails
+changes nothing.
+"""
+
+from __future__ import annotations
+
+from contextlib import asynccontextmanager
+
+from fastapi import Body, FastAPI, Path, Query, Request
+from fastapi.responses import JSONResponse
+
+from client.schema import (
+    STUDY_NAME_PATTERN,
+    AskRequest,
+    FailRequest,
+    StudySpec,
+    StudySummary,
+    StudyView,
+    TellRequest,
+    Trajectory,
+    Trial,
+)
+from service.studies import Conflict, InvalidRequest, Studies, StudyFinished, StudyNotFound, TrialNotFound, trial_view
+
+MAX_BODY_BYTES = 64 * 1024 * 1024
+
+StudyName = Path(pattern=STUDY_NAME_PATTERN, description="the study's name")
+TrialId = Path(ge=0, description="the trial's id")
+
+
+class BodyLimit:
+    """ASGI middleware refusing request bodies over ``limit`` bytes with 413, before they are parsed."""
+
+    def __init__(self, app, limit: int = MAX_BODY_BYTES):
+        self.app, self.limit = app, limit
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        declared = dict(scope.get("headers") or []).get(b"content-length")
+        if declared is not None and declared.isdigit() and int(declared) > self.limit:
+            return await self._refuse(send)
+        received = 0
+
+        async def limited_receive():
+            nonlocal received
+            message = await receive()
+            received += len(message.get("body", b""))
+            if received > self.limit:
+                raise _TooLarge
+            return message
+
+        try:
+            await self.app(scope, limited_receive, send)
+        except _TooLarge:
+            await self._refuse(send)
+
+    async def _refuse(self, send):
+        response = JSONResponse(
+            {"detail": f"request body over {self.limit} bytes", "code": "too_large"}, status_code=413
+        )
+        await send({"type": "http.response.start", "status": 413, "headers": response.raw_headers})
+        await send({"type": "http.response.body", "body": response.body})
+
+
+class _TooLarge(Exception):
+    pass
+
+
+def create_app(studies: Studies, lease_check_seconds: float = 1.0) -> FastAPI:
+    """The FastAPI application serving ``studies``; its lifespan runs the lease watcher."""
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        studies.start_lease_watcher(lease_check_seconds)
+        yield
+        studies.close()
+
+    app = FastAPI(
+        title="MBOA",
+        version="0.1.0",
+        summary="Model-based Bayesian optimization of policies (Wilson, Fern and Tadepalli, ECML 2010)",
+        lifespan=lifespan,
+    )
+    app.add_middleware(BodyLimit)
+
+    def error(status: int, code: str, detail: str) -> JSONResponse:
+        return JSONResponse({"detail": detail, "code": code}, status_code=status)
+
+    @app.exception_handler(StudyNotFound)
+    @app.exception_handler(TrialNotFound)
+    async def not_found(request: Request, exc: LookupError):
+        return error(404, "not_found", str(exc.args[0]) if exc.args else "not found")
+
+    @app.exception_handler(StudyFinished)
+    async def finished(request: Request, exc: StudyFinished):
+        return error(409, "study_finished", str(exc))
+
+    @app.exception_handler(Conflict)
+    async def conflict(request: Request, exc: Conflict):
+        return error(409, "conflict", str(exc))
+
+    @app.exception_handler(InvalidRequest)
+    async def invalid(request: Request, exc: InvalidRequest):
+        return error(422, "invalid", str(exc))
+
+    @app.get("/healthz", tags=["service"])
+    def healthz() -> dict:
+        return {"status": "ok", "studies": len(studies.names())}
+
+    @app.post("/v1/studies", tags=["studies"], response_model=StudyView, status_code=201)
+    def create_study(spec: StudySpec):
+        """Create a study; the same spec again returns the existing study (200), a different one is 409."""
+        state, created = studies.create(spec)
+        view = studies.view(state.spec.name)
+        if not created:
+            return JSONResponse(view.model_dump(mode="json", by_alias=True), status_code=200)
+        return view
+
+    @app.get("/v1/studies", tags=["studies"], response_model=list[StudySummary])
+    def list_studies():
+        return [studies.summary(name) for name in studies.names()]
+
+    @app.get("/v1/studies/{name}", tags=["studies"], response_model=StudyView)
+    def get_study(name: str = StudyName):
+        return studies.view(name)
+
+    @app.post("/v1/studies/{name}/ask", tags=["trials"], response_model=Trial, response_model_by_alias=True)
+    def ask(name: str = StudyName, request: AskRequest | None = Body(default=None)):
+        """A new running trial holding the next theta (expected improvement under the MBOA/BOA GP)."""
+        request = request or AskRequest()
+        return trial_view(studies.ask(name, request.worker_id, request.lease_seconds))
+
+    @app.post(
+        "/v1/studies/{name}/trials/{trial_id}/tell",
+        tags=["trials"],
+        response_model=Trial,
+        response_model_by_alias=True,
+    )
+    def tell(request: TellRequest, name: str = StudyName, trial_id: int = TrialId):
+        """Complete a trial with its return and trajectory. Idempotent: the same content again is accepted
+        and stores nothing twice; different content for a completed trial is 409."""
+        trial, _ = studies.tell(name, trial_id, request.return_, request.trajectory)
+        return trial_view(trial)
+
+    @app.post(
+        "/v1/studies/{name}/trials/{trial_id}/heartbeat",
+        tags=["trials"],
+        response_model=Trial,
+        response_model_by_alias=True,
+    )
+    def heartbeat(name: str = StudyName, trial_id: int = TrialId):
+        """Extend a running trial's lease by its lease length."""
+        return trial_view(studies.heartbeat(name, trial_id))
+
+    @app.post(
+        "/v1/studies/{name}/trials/{trial_id}/fail",
+        tags=["trials"],
+        response_model=Trial,
+        response_model_by_alias=True,
+    )
+    def fail(name: str = StudyName, trial_id: int = TrialId, request: FailRequest | None = Body(default=None)):
+        """The worker gives the trial up; it is abandoned and its theta is asked again."""
+        return trial_view(studies.fail(name, trial_id, (request or FailRequest()).reason))
+
+    @app.get(
+        "/v1/studies/{name}/trials", tags=["trials"], response_model=list[Trial], response_model_by_alias=True
+    )
+    def list_trials(
+        name: str = StudyName,
+        state: str | None = Query(default=None, pattern="^(running|complete|failed|abandoned)$"),
+    ):
+        return [trial_view(t) for t in studies.trials(name, state)]
+
+    @app.get(
+        "/v1/studies/{name}/trials/{trial_id}",
+        tags=["trials"],
+        response_model=Trial,
+        response_model_by_alias=True,
+    )
+    def get_trial(name: str = StudyName, trial_id: int = TrialId):
+        return trial_view(studies.trial(name, trial_id))
+
+    @app.get("/v1/studies/{name}/trials/{trial_id}/trajectory", tags=["trials"], response_model=Trajectory)
+    def get_trajectory(name: str = StudyName, trial_id: int = TrialId):
+        stored = studies.trajectory(name, trial_id)
+        if stored is None:
+            raise TrialNotFound(f"trial {trial_id} of study {name!r} has no trajectory")
+        return Trajectory.from_arrays(stored.states, stored.actions, stored.rewards, stored.terminated)
+
+    @app.get("/v1/studies/{name}/best", tags=["trials"], response_model=Trial, response_model_by_alias=True)
+    def best(name: str = StudyName):
+        """The complete trial with the highest return (404 while none is complete)."""
+        trial = studies.best(name)
+        if trial is None:
+            raise TrialNotFound(f"study {name!r} has no complete trial yet")
+        return trial_view(trial)
+
+    return app

@@ -1,0 +1,593 @@
+"""Gaussian-process regression for BOA and MBOA (Wilson, Fern & Tadepalli, ECML 2010, sections 2-3, 4.1).
+
+What this module holds:
+
+- the squared-exponential kernel of eq. 17, ``k(a, b) = sf2 * exp(-0.5 * rho * |a - b|^2)`` with
+  ``rho = 1 / length**2`` and a signal variance ``sf2`` (the paper's kernel has ``sf2 = 1`` and a hand-tuned
+  ``rho``; we fit both), with one length scale (``"se"``, as in the paper) or one per input dimension
+  (``"se_ard"``);
+- the log marginal likelihood of eq. 15, written properly: ``y ~ N(beta * m, K + noise * I)``, where the
+  paper's ``K^-1`` in the quadratic form is read as ``(K + noise I)^-1`` to match its determinant term;
+- the closed-form beta of eq. 16 (the weight of the model-based mean of eq. 14), clipped to [0, 1];
+- maximum-marginal-likelihood fitting of the hyperparameters (with beta profiled out for MBOA) using
+  L-BFGS-B and analytic gradients;
+- the GP posterior: mean eq. 12 with beta (section 3.3; eq. 8 when there is no prior mean) and
+  variance eq. 13 (= eq. 9).
+
+Conventions: inputs live in ``[-1, 1]^d`` (paper, 4.1). Targets ``y`` and the prior mean ``m`` are expected
+to be pre-scaled by the caller to O(1), by dividing both by one positive constant (this leaves beta of
+eq. 16 unchanged). All matrices are factorized by Cholesky; when ``K + noise I`` is numerically not positive
+definite a small diagonal jitter is added (see :data:`JITTER_START`). Pure numpy/scipy, no I/O.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import LinAlgError, cho_solve, cholesky, solve_triangular
+from scipy.optimize import minimize
+from scipy.spatial.distance import cdist
+
+__all__ = [
+    "KERNELS",
+    "LENGTH_SCALE_BOUNDS",
+    "SIGNAL_VARIANCE_BOUNDS",
+    "NOISE_VARIANCE_BOUNDS",
+    "Hyperparameters",
+    "GPFit",
+    "GPPosterior",
+    "se_kernel",
+    "log_marginal_likelihood",
+    "profiled_beta",
+    "fit_gp",
+    "fixed_gp_fit",
+]
+
+KERNELS: tuple[str, ...] = ("se", "se_ard")
+
+# --- Hyperparameter bounds (the box searched by fit_gp, in log space) ---------------------------------------
+#: Length scale. Inputs live in [-1, 1]^d, so the box is 2 wide per dimension. 0.01 (1/200 of the width) is
+#: below anything a realistic number of episodes (n <= ~1000) can resolve: there the kernel is already
+#: white noise at the sample spacing. 20 is 10x the width: at 20 the correlation across the whole box is
+#: >= exp(-0.5 * (2 sqrt(d) / 20)^2) > 0.98 for d <= 4, i.e. the GP is effectively constant / quadratic.
+LENGTH_SCALE_BOUNDS: tuple[float, float] = (0.01, 20.0)
+#: Signal variance. y is pre-scaled to O(1) by the caller, so a signal standard deviation between 0.01 and
+#: 100 covers everything from "almost no residual left" (a good MBOA model) to a badly mis-scaled target.
+SIGNAL_VARIANCE_BOUNDS: tuple[float, float] = (1e-4, 1e4)
+#: Noise variance. Episodic returns are Monte-Carlo noisy; with y of O(1) a noise standard deviation of
+#: 1e-3 (variance 1e-6) is below any meaningful resolution, while allowing smaller values only worsens the
+#: conditioning of K + noise I (ratio signal / noise <= 1e10 here) without changing predictions. The upper
+#: bound 10 (sd ~3) allows "everything is noise" for O(1) data.
+NOISE_VARIANCE_BOUNDS: tuple[float, float] = (1e-6, 10.0)
+
+#: Jitter policy: when the Cholesky factorization of K + noise I fails, ``JITTER_START * mean(diag)`` is
+#: added to the diagonal and multiplied by 10 until the factorization succeeds or the jitter would exceed
+#: ``JITTER_MAX * mean(diag)``, at which point the failure is raised. Inside the bounds above this is only
+#: reached for (near-)duplicate inputs with a tiny noise variance; the jitter then acts as extra noise.
+JITTER_START: float = 1e-10
+JITTER_MAX: float = 1e-3
+
+_LOG_2PI = float(np.log(2.0 * np.pi))
+
+
+# --- Hyperparameters and kernel (eq. 17) --------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class Hyperparameters:
+    """GP kernel hyperparameters.
+
+    Attributes
+    ----------
+    signal_variance : float
+        ``sf2``, the prior variance of the latent function (eq. 17 has ``sf2 = 1``).
+    length_scales : numpy.ndarray
+        Shape ``(1,)`` for ``"se"`` (eq. 17's single ``rho = 1 / length**2``) or ``(d,)`` for ``"se_ard"``.
+        Stored as a read-only float array.
+    noise_variance : float
+        Observation-noise variance added to the diagonal of K.
+    """
+
+    signal_variance: float
+    length_scales: np.ndarray
+    noise_variance: float
+
+    def __post_init__(self) -> None:
+        ls = np.array(self.length_scales, dtype=float).reshape(-1)
+        if ls.size == 0 or not np.all(np.isfinite(ls)) or np.any(ls <= 0):
+            raise ValueError(f"length_scales must be a non-empty vector of positive numbers, got {ls!r}")
+        ls.setflags(write=False)
+        object.__setattr__(self, "length_scales", ls)
+        for name in ("signal_variance", "noise_variance"):
+            value = float(getattr(self, name))
+            if not np.isfinite(value) or value < 0:
+                raise ValueError(f"{name} must be a finite non-negative number, got {value!r}")
+            object.__setattr__(self, name, value)
+        if self.signal_variance <= 0:
+            raise ValueError("signal_variance must be positive")
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Hyperparameters):
+            return NotImplemented
+        return (
+            self.signal_variance == other.signal_variance
+            and self.noise_variance == other.noise_variance
+            and np.array_equal(self.length_scales, other.length_scales)
+        )
+
+    def __hash__(self) -> int:
+        return hash((self.signal_variance, tuple(self.length_scales.tolist()), self.noise_variance))
+
+    @property
+    def kernel(self) -> str:
+        """``"se"`` when there is one length scale, else ``"se_ard"``."""
+        return "se" if self.length_scales.size == 1 else "se_ard"
+
+    @property
+    def rho(self) -> np.ndarray:
+        """Eq. 17's scaling parameter(s), ``rho = 1 / length_scales**2``."""
+        return 1.0 / self.length_scales**2
+
+
+def se_kernel(XA: np.ndarray, XB: np.ndarray, hp: Hyperparameters) -> np.ndarray:
+    """Squared-exponential kernel matrix (eq. 17, times a signal variance).
+
+    ``k(a, b) = signal_variance * exp(-0.5 * sum(((a - b) / length_scales)**2))``, i.e. eq. 17 with
+    ``rho = 1 / length**2``. A length-scale vector of shape ``(1,)`` gives the isotropic kernel ``"se"``, one
+    of shape ``(d,)`` the ARD kernel ``"se_ard"``.
+
+    Parameters
+    ----------
+    XA : numpy.ndarray, shape (na, d)
+    XB : numpy.ndarray, shape (nb, d)
+    hp : Hyperparameters
+
+    Returns
+    -------
+    numpy.ndarray, shape (na, nb)
+    """
+    XA = _as_matrix(XA, "XA")
+    XB = _as_matrix(XB, "XB")
+    if XA.shape[1] != XB.shape[1]:
+        raise ValueError(f"XA and XB have different dimensions: {XA.shape[1]} != {XB.shape[1]}")
+    _check_length_scales(hp, XA.shape[1])
+    # cdist computes differences directly (no |a|^2 + |b|^2 - 2ab cancellation), so k(x, x) = sf2 exactly.
+    sq = cdist(XA / hp.length_scales, XB / hp.length_scales, "sqeuclidean")
+    return hp.signal_variance * np.exp(-0.5 * sq)
+
+
+# --- Linear algebra helpers ---------------------------------------------------------------------------------
+def _as_matrix(X: np.ndarray, name: str) -> np.ndarray:
+    X = np.asarray(X, dtype=float)
+    if X.ndim != 2:
+        raise ValueError(f"{name} must be a 2-D array of shape (n, d), got shape {X.shape}")
+    if not np.all(np.isfinite(X)):
+        raise ValueError(f"{name} contains NaN or infinite values")
+    return X
+
+
+def _as_vector(v: np.ndarray | None, n: int, name: str) -> np.ndarray:
+    if v is None:
+        return np.zeros(n)
+    v = np.asarray(v, dtype=float).reshape(-1)
+    if v.shape != (n,):
+        raise ValueError(f"{name} must have shape ({n},), got {v.shape}")
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"{name} contains NaN or infinite values")
+    return v
+
+
+def _check_length_scales(hp: Hyperparameters, d: int) -> None:
+    if hp.length_scales.size not in (1, d):
+        raise ValueError(
+            f"length_scales has {hp.length_scales.size} entries, expected 1 (se) or {d} (se_ard)"
+        )
+
+
+def _cholesky_with_jitter(Ky: np.ndarray) -> np.ndarray:
+    """Lower Cholesky factor of ``Ky``, adding diagonal jitter if needed (see :data:`JITTER_START`)."""
+    try:
+        return cholesky(Ky, lower=True, check_finite=False)
+    except LinAlgError:
+        pass
+    scale = float(np.mean(np.diag(Ky))) if Ky.size else 1.0
+    scale = scale if np.isfinite(scale) and scale > 0 else 1.0
+    jitter = JITTER_START * scale
+    while jitter <= JITTER_MAX * scale:
+        try:
+            return cholesky(Ky + jitter * np.eye(Ky.shape[0]), lower=True, check_finite=False)
+        except LinAlgError:
+            jitter *= 10.0
+    raise LinAlgError("K + noise I is not positive definite even with jitter")
+
+
+def _factor(X: np.ndarray, hp: Hyperparameters) -> tuple[np.ndarray, bool]:
+    """``cho_solve``-ready factor ``(L, True)`` of ``Ky = K + noise I``."""
+    Ky = se_kernel(X, X, hp)
+    Ky[np.diag_indices_from(Ky)] += hp.noise_variance
+    return _cholesky_with_jitter(Ky), True
+
+
+# --- beta (eq. 14-16) and the likelihood (eq. 15) -----------------------------------------------------------
+def profiled_beta(
+    chol_factor: tuple[np.ndarray, bool], y: np.ndarray, prior_mean: np.ndarray
+) -> tuple[float, bool]:
+    """Maximum-likelihood weight of the model-based mean (eq. 16), clipped to [0, 1].
+
+    ``beta = y^T Ky^-1 m / (m^T Ky^-1 m)`` with ``Ky = K + noise I``: the stationary point of eq. 15 in beta.
+    The clipping to [0, 1] is the range implied by eq. 14 (a convex combination); since eq. 15 is a concave
+    quadratic in beta, the clipped value is the constrained maximizer.
+
+    Parameters
+    ----------
+    chol_factor : tuple (numpy.ndarray, bool)
+        Cholesky factor of ``Ky`` as accepted by :func:`scipy.linalg.cho_solve`, e.g. ``(L, True)`` from
+        ``scipy.linalg.cholesky(Ky, lower=True)`` or the output of ``scipy.linalg.cho_factor(Ky)``.
+    y : numpy.ndarray, shape (n,)
+        Observed (scaled) returns.
+    prior_mean : numpy.ndarray, shape (n,)
+        Model-based mean ``m(D, theta_i)`` (eq. 11) at the observed points, on the same scale as ``y``.
+
+    Returns
+    -------
+    beta : float
+        In [0, 1].
+    was_clipped : bool
+        True when eq. 16 fell outside [0, 1], or when ``m^T Ky^-1 m`` is ~0 (``m`` all zeros), in which case
+        ``beta = 0``.
+    """
+    y = np.asarray(y, dtype=float).reshape(-1)
+    m = np.asarray(prior_mean, dtype=float).reshape(-1)
+    scale = float(np.max(np.abs(m))) if m.size else 0.0
+    if not np.isfinite(scale) or scale == 0.0:
+        return 0.0, True
+    # Scale-invariant evaluation of eq. 16: with m_s = m / max|m|, m_s^T Ky^-1 m_s >= 1 / lambda_max(Ky) > 0.
+    m_s = m / scale
+    Kinv_m = cho_solve(chol_factor, m_s, check_finite=False)
+    denom = float(m_s @ Kinv_m)
+    if not np.isfinite(denom) or denom <= 0.0:
+        return 0.0, True
+    raw = float(y @ Kinv_m) / denom / scale
+    if not np.isfinite(raw):
+        return (1.0 if raw > 0 else 0.0), True
+    beta = min(max(raw, 0.0), 1.0)
+    return beta, beta != raw
+
+
+def log_marginal_likelihood(
+    X: np.ndarray, y: np.ndarray, prior_mean: np.ndarray | None, hp: Hyperparameters, beta: float
+) -> float:
+    """Log marginal likelihood of eq. 15, written properly.
+
+    ``log N(y; beta * m, Ky) = -1/2 r^T Ky^-1 r - 1/2 log|Ky| - n/2 log(2 pi)`` with ``r = y - beta m`` and
+    ``Ky = K + noise I`` (the paper writes ``K^-1`` in the quadratic form; it is the same ``Ky`` as in the
+    determinant).
+
+    Parameters
+    ----------
+    X : numpy.ndarray, shape (n, d)
+    y : numpy.ndarray, shape (n,)
+    prior_mean : numpy.ndarray of shape (n,) or None
+        ``m`` at ``X``; None means zero (BOA).
+    hp : Hyperparameters
+    beta : float
+
+    Returns
+    -------
+    float
+    """
+    X = _as_matrix(X, "X")
+    n = X.shape[0]
+    y = _as_vector(y, n, "y")
+    m = _as_vector(prior_mean, n, "prior_mean")
+    L, lower = _factor(X, hp)
+    r = y - beta * m
+    alpha = cho_solve((L, lower), r, check_finite=False)
+    return float(-0.5 * r @ alpha - np.sum(np.log(np.diag(L))) - 0.5 * n * _LOG_2PI)
+
+
+# --- Fitting (maximum of eq. 15, beta profiled by eq. 16) ---------------------------------------------------
+@dataclass(frozen=True)
+class GPFit:
+    """Result of :func:`fit_gp`.
+
+    Attributes
+    ----------
+    hyperparameters : Hyperparameters
+    beta : float
+        Eq. 16 at the fitted hyperparameters, clipped to [0, 1]; 0.0 when there is no prior mean (BOA).
+    beta_clipped : bool
+        Whether eq. 16 was clipped (always False for BOA).
+    log_marginal_likelihood : float
+        Eq. 15 at (hyperparameters, beta).
+    """
+
+    hyperparameters: Hyperparameters
+    beta: float
+    beta_clipped: bool
+    log_marginal_likelihood: float
+
+
+def _pairwise_sq_diffs(X: np.ndarray, kernel: str) -> np.ndarray:
+    """Squared differences for the gradient: shape (n, n, 1) summed over dimensions for ``"se"``, (n, n, d)
+    per dimension for ``"se_ard"``."""
+    X = _as_matrix(X, "X")
+    if kernel == "se":
+        return cdist(X, X, "sqeuclidean")[:, :, None]
+    if kernel == "se_ard":
+        return (X[:, None, :] - X[None, :, :]) ** 2
+    raise ValueError(f"unknown kernel {kernel!r}; expected one of {KERNELS}")
+
+
+def _theta_to_hp(theta: np.ndarray) -> Hyperparameters:
+    """theta = [log signal_variance, log length_scales..., log noise_variance]."""
+    return Hyperparameters(float(np.exp(theta[0])), np.exp(theta[1:-1]), float(np.exp(theta[-1])))
+
+
+def _hp_to_theta(hp: Hyperparameters) -> np.ndarray:
+    return np.concatenate(
+        [[np.log(hp.signal_variance)], np.log(hp.length_scales), [np.log(hp.noise_variance)]]
+    )
+
+
+def _objective(
+    theta: np.ndarray, D2: np.ndarray, y: np.ndarray, prior_mean: np.ndarray | None
+) -> tuple[float, np.ndarray, float, bool]:
+    """Negative profiled log marginal likelihood, its gradient in theta, and the profiled beta.
+
+    ``D2`` is :func:`_pairwise_sq_diffs` of the inputs, with as many trailing entries as length scales.
+    """
+    n = y.shape[0]
+    sf2 = np.exp(theta[0])
+    inv_l2 = np.exp(-2.0 * theta[1:-1])
+    sn2 = np.exp(theta[-1])
+    Kf = sf2 * np.exp(-0.5 * (D2 @ inv_l2))  # eq. 17 times sf2
+    Ky = Kf.copy()
+    Ky[np.diag_indices(n)] += sn2
+    L = _cholesky_with_jitter(Ky)
+    factor = (L, True)
+    if prior_mean is None:
+        beta, clipped = 0.0, False
+        r = y
+    else:
+        beta, clipped = profiled_beta(factor, y, prior_mean)  # eq. 16, clipped
+        r = y - beta * prior_mean
+    alpha = cho_solve(factor, r, check_finite=False)
+    lml = -0.5 * r @ alpha - np.sum(np.log(np.diag(L))) - 0.5 * n * _LOG_2PI  # eq. 15
+    # d lml / d theta_j = 1/2 tr((alpha alpha^T - Ky^-1) dKy/dtheta_j) at fixed beta. By the envelope theorem
+    # this is also the gradient of the profiled function max_beta lml: in the interior d lml / d beta = 0,
+    # and where beta is clipped it is locally constant.
+    W = np.outer(alpha, alpha) - cho_solve(factor, np.eye(n), check_finite=False)
+    WK = W * Kf
+    grad = np.empty_like(theta)
+    grad[0] = 0.5 * np.sum(WK)  # dKy/dlog sf2 = Kf
+    grad[1:-1] = 0.5 * np.einsum("ij,ijk->k", WK, D2) * inv_l2  # dKy/dlog l_k = Kf * D2_k / l_k^2
+    grad[-1] = 0.5 * sn2 * np.trace(W)  # dKy/dlog sn2 = sn2 I
+    return -float(lml), -grad, beta, clipped
+
+
+def _negative_lml_and_grad(
+    theta: np.ndarray, D2: np.ndarray, y: np.ndarray, prior_mean: np.ndarray | None
+) -> tuple[float, np.ndarray]:
+    """Negative (profiled, when ``prior_mean`` is given) eq. 15 and its analytic gradient in
+    ``theta = [log sf2, log l_1..l_p, log noise]``; the function L-BFGS-B minimizes in :func:`fit_gp`."""
+    value, grad, _, _ = _objective(np.asarray(theta, dtype=float), D2, y, prior_mean)
+    return value, grad
+
+
+def _log_bounds(n_length: int) -> np.ndarray:
+    rows = [SIGNAL_VARIANCE_BOUNDS] + [LENGTH_SCALE_BOUNDS] * n_length + [NOISE_VARIANCE_BOUNDS]
+    return np.log(np.array(rows, dtype=float))
+
+
+def _default_theta(X: np.ndarray, y: np.ndarray, prior_mean: np.ndarray | None, n_length: int) -> np.ndarray:
+    """A sensible starting point: signal variance = mean square of the residual after a least-squares beta
+    (the GP has zero mean), noise = 1 % of it, length scale 0.5 sqrt(d) (about 60 % of the mean distance
+    between random points of [-1, 1]^d)."""
+    d = X.shape[1]
+    r = y
+    if prior_mean is not None and np.any(prior_mean):
+        b = float(np.clip((y @ prior_mean) / (prior_mean @ prior_mean), 0.0, 1.0))
+        r = y - b * prior_mean
+    sf2 = float(np.mean(r**2)) if r.size else 1.0
+    sf2 = sf2 if np.isfinite(sf2) and sf2 > 1e-3 else 1.0
+    return np.concatenate([[np.log(sf2)], np.full(n_length, np.log(0.5 * np.sqrt(d))), [np.log(0.01 * sf2)]])
+
+
+def _initial_theta(initial: GPFit | Hyperparameters, n_length: int) -> np.ndarray:
+    hp = initial.hyperparameters if isinstance(initial, GPFit) else initial
+    ls = hp.length_scales
+    if ls.size != n_length:  # switching kernels: repeat a single scale / take the geometric mean
+        ls = np.full(n_length, np.exp(np.mean(np.log(ls))))
+    return _hp_to_theta(Hyperparameters(hp.signal_variance, ls, max(hp.noise_variance, 1e-300)))
+
+
+def fit_gp(
+    X: np.ndarray,
+    y: np.ndarray,
+    prior_mean: np.ndarray | None = None,
+    *,
+    kernel: str = "se",
+    restarts: int = 5,
+    rng: np.random.Generator | int | None = None,
+    initial: GPFit | Hyperparameters | None = None,
+) -> GPFit:
+    """Fit hyperparameters by maximum marginal likelihood (eq. 15), profiling beta (eq. 16) for MBOA.
+
+    L-BFGS-B with analytic gradients over ``log signal_variance``, ``log length_scales`` and
+    ``log noise_variance`` inside the box :data:`SIGNAL_VARIANCE_BOUNDS`, :data:`LENGTH_SCALE_BOUNDS`,
+    :data:`NOISE_VARIANCE_BOUNDS`, from ``restarts`` starting points; the best optimum is returned.
+    When ``prior_mean`` is given, beta is eq. 16 clipped to [0, 1] for every hyperparameter setting, so the
+    function maximized is ``max_beta L(hp, beta)``.
+
+    Parameters
+    ----------
+    X : numpy.ndarray, shape (n, d)
+        Inputs, expected in [-1, 1]^d. ``n >= 1``.
+    y : numpy.ndarray, shape (n,)
+        Returns, pre-scaled by the caller to O(1).
+    prior_mean : numpy.ndarray of shape (n,) or None
+        Model-based mean at ``X`` (eq. 11), on the same scale as ``y`` (MBOA). None means BOA: zero mean,
+        beta = 0.
+    kernel : {"se", "se_ard"}
+        One length scale (eq. 17) or one per dimension.
+    restarts : int
+        Number of starting points (>= 1). The first is ``initial`` if given (a warm start from a previous
+        fit, clipped into the bounds), else :func:`_default_theta`; the others are drawn log-uniformly
+        inside the bounds from ``rng``.
+    rng : numpy.random.Generator, int or None
+        Source of the random starting points (passed to :func:`numpy.random.default_rng`).
+    initial : GPFit or Hyperparameters or None
+        Warm start. A length-scale vector of the wrong size (kernel switched) is replaced by its geometric
+        mean repeated.
+
+    Returns
+    -------
+    GPFit
+    """
+    if kernel not in KERNELS:
+        raise ValueError(f"unknown kernel {kernel!r}; expected one of {KERNELS}")
+    if restarts < 1:
+        raise ValueError("restarts must be >= 1")
+    X = _as_matrix(X, "X")
+    n, d = X.shape
+    if n < 1:
+        raise ValueError("fit_gp needs at least one observation")
+    y = _as_vector(y, n, "y")
+    m = None if prior_mean is None else _as_vector(prior_mean, n, "prior_mean")
+    n_length = 1 if kernel == "se" else d
+    bounds = _log_bounds(n_length)
+    gen = np.random.default_rng(rng)
+
+    first = _default_theta(X, y, m, n_length) if initial is None else _initial_theta(initial, n_length)
+    starts = [first]
+    starts += list(gen.uniform(bounds[:, 0], bounds[:, 1], size=(restarts - 1, bounds.shape[0])))
+
+    D2 = _pairwise_sq_diffs(X, kernel)
+    best_theta, best_value = None, np.inf
+    for theta0 in starts:
+        theta0 = np.clip(theta0, bounds[:, 0], bounds[:, 1])
+        try:
+            res = minimize(
+                _negative_lml_and_grad,
+                theta0,
+                args=(D2, y, m),
+                jac=True,
+                method="L-BFGS-B",
+                bounds=bounds,
+                options={"maxiter": 500, "ftol": 1e-12, "gtol": 1e-7},
+            )
+        except LinAlgError:
+            continue
+        if np.isfinite(res.fun) and res.fun < best_value:
+            best_theta, best_value = np.clip(res.x, bounds[:, 0], bounds[:, 1]), float(res.fun)
+    if best_theta is None:
+        raise LinAlgError("marginal-likelihood optimization failed from every starting point")
+
+    value, _, beta, clipped = _objective(best_theta, D2, y, m)
+    return GPFit(
+        hyperparameters=_theta_to_hp(best_theta),
+        beta=float(beta),
+        beta_clipped=bool(clipped),
+        log_marginal_likelihood=-value,
+    )
+
+
+def fixed_gp_fit(X: np.ndarray, y: np.ndarray, prior_mean: np.ndarray | None, hp: Hyperparameters) -> GPFit:
+    """A :class:`GPFit` for given (not fitted) hyperparameters: beta by eq. 16 (clipped), likelihood eq. 15.
+
+    For studies whose GP hyperparameters are fixed (as the paper hand-tuned rho per task). ``hp`` is used
+    as given, without clipping into the fitting bounds.
+
+    Parameters
+    ----------
+    X : numpy.ndarray, shape (n, d)
+    y : numpy.ndarray, shape (n,)
+    prior_mean : numpy.ndarray of shape (n,) or None
+        ``m`` at ``X`` (MBOA), or None (BOA: beta = 0, not clipped).
+    hp : Hyperparameters
+
+    Returns
+    -------
+    GPFit
+    """
+    X = _as_matrix(X, "X")
+    n, d = X.shape
+    if n < 1:
+        raise ValueError("fixed_gp_fit needs at least one observation")
+    _check_length_scales(hp, d)
+    y = _as_vector(y, n, "y")
+    if prior_mean is None:
+        beta, clipped = 0.0, False
+    else:
+        prior_mean = _as_vector(prior_mean, n, "prior_mean")
+        beta, clipped = profiled_beta(_factor(X, hp), y, prior_mean)  # eq. 16, clipped
+    lml = log_marginal_likelihood(X, y, prior_mean, hp, beta)  # eq. 15
+    return GPFit(hp, beta=float(beta), beta_clipped=bool(clipped), log_marginal_likelihood=lml)
+
+
+# --- Posterior (eq. 12-13) ----------------------------------------------------------------------------------
+class GPPosterior:
+    """GP posterior conditioned on data, with prior mean ``beta * m(x)`` (eq. 14) or zero.
+
+    Parameters
+    ----------
+    X : numpy.ndarray, shape (n, d)
+    y : numpy.ndarray, shape (n,)
+    prior_mean : numpy.ndarray of shape (n,) or None
+        ``m`` at ``X``; None means zeros (BOA).
+    hp : Hyperparameters
+    beta : float
+        Weight of the prior mean (eq. 16). Ignored (treated as 0) when ``prior_mean`` is None.
+    """
+
+    def __init__(
+        self,
+        X: np.ndarray,
+        y: np.ndarray,
+        prior_mean: np.ndarray | None,
+        hp: Hyperparameters,
+        beta: float,
+    ) -> None:
+        self.X = _as_matrix(X, "X")
+        n, d = self.X.shape
+        _check_length_scales(hp, d)
+        self.y = _as_vector(y, n, "y")
+        self.has_prior_mean = prior_mean is not None
+        self.prior_mean = _as_vector(prior_mean, n, "prior_mean")
+        self.hp = hp
+        self.beta = float(beta) if self.has_prior_mean else 0.0
+        self.chol = _factor(self.X, hp)  # (L, lower) of Ky = K + noise I
+        # Ky^-1 (y - beta m(X)), shared by every prediction (eq. 12)
+        self.alpha = cho_solve(self.chol, self.y - self.beta * self.prior_mean, check_finite=False)
+
+    def predict(
+        self, X_new: np.ndarray, prior_mean_new: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Posterior mean and latent-function variance at new points.
+
+        mean = ``beta m(x) + k(x, X) Ky^-1 (y - beta m(X))`` (eq. 12 with beta, section 3.3; eq. 8 for BOA);
+        var = ``k(x, x) - k(x, X) Ky^-1 k(X, x)`` (eq. 13 = eq. 9), the variance of f(x): observation noise is
+        not added. Clipped at >= 0 against round-off.
+
+        Parameters
+        ----------
+        X_new : numpy.ndarray, shape (q, d)
+        prior_mean_new : numpy.ndarray of shape (q,) or None
+            ``m`` at ``X_new``. Required when the posterior has a prior mean and ``beta != 0``.
+
+        Returns
+        -------
+        mean, var : numpy.ndarray, shape (q,)
+        """
+        X_new = _as_matrix(X_new, "X_new")
+        if X_new.shape[1] != self.X.shape[1]:
+            raise ValueError(f"X_new has {X_new.shape[1]} columns, expected {self.X.shape[1]}")
+        q = X_new.shape[0]
+        if prior_mean_new is None and self.beta != 0.0:
+            raise ValueError("prior_mean_new is required: the posterior has a prior mean with beta != 0")
+        m_new = _as_vector(prior_mean_new, q, "prior_mean_new")
+        Ks = se_kernel(X_new, self.X, self.hp)  # k(x, X), shape (q, n)
+        mean = self.beta * m_new + Ks @ self.alpha  # eq. 12
+        V = solve_triangular(self.chol[0], Ks.T, lower=True, check_finite=False)
+        var = self.hp.signal_variance - np.sum(V * V, axis=0)  # eq. 13, k(x, x) = signal_variance
+        return mean, np.maximum(var, 0.0)

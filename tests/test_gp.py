@@ -1,0 +1,356 @@
+"""Tests for service.optimizer.gp: kernel (eq. 17), likelihood (eq. 15), beta (eq. 16), posterior (eq. 12-13)
+and maximum-likelihood fitting."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from scipy.linalg import cho_factor
+from scipy.stats import multivariate_normal
+from sklearn.exceptions import ConvergenceWarning
+from sklearn.gaussian_process import GaussianProcessRegressor
+from sklearn.gaussian_process.kernels import RBF, WhiteKernel
+from sklearn.gaussian_process.kernels import ConstantKernel as C
+
+from service.optimizer.gp import (
+    LENGTH_SCALE_BOUNDS,
+    NOISE_VARIANCE_BOUNDS,
+    SIGNAL_VARIANCE_BOUNDS,
+    GPFit,
+    GPPosterior,
+    Hyperparameters,
+    _hp_to_theta,
+    _negative_lml_and_grad,
+    _pairwise_sq_diffs,
+    fit_gp,
+    fixed_gp_fit,
+    log_marginal_likelihood,
+    profiled_beta,
+    se_kernel,
+)
+
+
+def _data(n: int, d: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(-1, 1, size=(n, d))
+    y = np.sin(3 * X[:, 0]) + 0.5 * X[:, -1] ** 2 + 0.05 * rng.normal(size=n)
+    return X, y
+
+
+def _model_mean(X: np.ndarray) -> np.ndarray:
+    """A smooth stand-in for the model-based mean m(D, theta) of eq. 11."""
+    return 2.0 + np.cos(2 * X[:, 0]) + X[:, -1]
+
+
+def _ky(X: np.ndarray, hp: Hyperparameters) -> np.ndarray:
+    return se_kernel(X, X, hp) + hp.noise_variance * np.eye(len(X))
+
+
+def _sample_gp(X: np.ndarray, hp: Hyperparameters, rng: np.random.Generator) -> np.ndarray:
+    """One draw of y = f(X) + noise with f ~ GP(0, k)."""
+    L = np.linalg.cholesky(_ky(X, hp))
+    return L @ rng.normal(size=len(X))
+
+
+def _sklearn_fixed(hp: Hyperparameters, X: np.ndarray, y: np.ndarray) -> GaussianProcessRegressor:
+    ls = float(hp.length_scales[0]) if hp.length_scales.size == 1 else hp.length_scales.copy()
+    kernel = C(hp.signal_variance, "fixed") * RBF(ls, "fixed")
+    return GaussianProcessRegressor(
+        kernel=kernel, alpha=hp.noise_variance, optimizer=None, normalize_y=False
+    ).fit(X, y)
+
+
+HP_SE = Hyperparameters(1.7, np.array([0.45]), 0.02)
+HP_ARD = Hyperparameters(0.8, np.array([0.3, 0.9, 1.6]), 0.005)
+
+
+# --- kernel ------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("hp", [HP_SE, HP_ARD], ids=["se", "se_ard"])
+def test_se_kernel_matches_eq17_and_sklearn(hp: Hyperparameters) -> None:
+    rng = np.random.default_rng(1)
+    XA, XB = rng.uniform(-1, 1, (7, 3)), rng.uniform(-1, 1, (5, 3))
+    K = se_kernel(XA, XB, hp)
+    diff = (XA[:, None, :] - XB[None, :, :]) / hp.length_scales
+    expected = hp.signal_variance * np.exp(-0.5 * np.sum(diff**2, axis=-1))
+    np.testing.assert_allclose(K, expected, rtol=1e-13, err_msg="se_kernel differs from eq. 17 times sf2")
+    ls = float(hp.length_scales[0]) if hp.length_scales.size == 1 else hp.length_scales
+    np.testing.assert_allclose(
+        K, (C(hp.signal_variance) * RBF(ls))(XA, XB), rtol=1e-12, err_msg="se_kernel differs from sklearn"
+    )
+    if hp.length_scales.size == 1:
+        rho = hp.rho[0]
+        sq = np.sum((XA[:, None, :] - XB[None, :, :]) ** 2, axis=-1)
+        np.testing.assert_allclose(K, hp.signal_variance * np.exp(-0.5 * rho * sq), rtol=1e-13)
+
+
+def test_hyperparameters_validate_and_freeze_length_scales() -> None:
+    hp = Hyperparameters(1.0, [0.5, 0.7], 0.1)
+    assert isinstance(hp.length_scales, np.ndarray) and hp.kernel == "se_ard"
+    with pytest.raises(ValueError):
+        hp.length_scales[0] = 3.0
+    with pytest.raises(ValueError, match="length_scales"):
+        Hyperparameters(1.0, np.array([-1.0]), 0.1)
+    with pytest.raises(ValueError, match="signal_variance"):
+        Hyperparameters(0.0, np.array([1.0]), 0.1)
+
+
+# --- posterior (eq. 12-13) ---------------------------------------------------------------------------------
+@pytest.mark.parametrize("hp", [HP_SE, HP_ARD], ids=["se", "se_ard"])
+def test_posterior_matches_sklearn_with_fixed_kernel(hp: Hyperparameters) -> None:
+    X, y = _data(30, 3, seed=2)
+    X_new = np.random.default_rng(3).uniform(-1, 1, (40, 3))
+    mean, var = GPPosterior(X, y, None, hp, beta=0.0).predict(X_new)
+    sk_mean, sk_std = _sklearn_fixed(hp, X, y).predict(X_new, return_std=True)
+    np.testing.assert_allclose(
+        mean, sk_mean, rtol=1e-8, err_msg="posterior mean (eq. 8/12) differs from sklearn"
+    )
+    np.testing.assert_allclose(
+        var, sk_std**2, rtol=1e-8, err_msg="posterior variance (eq. 13) differs from sklearn"
+    )
+
+
+@pytest.mark.parametrize("hp", [HP_SE, HP_ARD], ids=["se", "se_ard"])
+def test_posterior_with_prior_mean_matches_sklearn_on_residuals(hp: Hyperparameters) -> None:
+    X, y = _data(30, 3, seed=4)
+    X_new = np.random.default_rng(5).uniform(-1, 1, (40, 3))
+    m, m_new, beta = _model_mean(X), _model_mean(X_new), 0.37
+    mean, var = GPPosterior(X, y, m, hp, beta).predict(X_new, m_new)
+    sk = _sklearn_fixed(hp, X, y - beta * m)
+    sk_mean, sk_std = sk.predict(X_new, return_std=True)
+    np.testing.assert_allclose(
+        mean,
+        sk_mean + beta * m_new,
+        rtol=1e-8,
+        err_msg="eq. 12 mean with beta differs from sklearn on residuals",
+    )
+    np.testing.assert_allclose(var, sk_std**2, rtol=1e-8, err_msg="eq. 13 variance changed by the prior mean")
+
+
+def test_posterior_variance_is_latent_and_nonnegative() -> None:
+    X, y = _data(20, 2, seed=6)
+    hp = Hyperparameters(1.0, np.array([0.5]), 1e-6)
+    post = GPPosterior(X, y, None, hp, 0.0)
+    mean, var = post.predict(X)
+    assert np.all(var >= 0), "posterior variance is negative"
+    assert np.all(var < 1e-5), "variance at training points should be ~noise-free latent variance (tiny)"
+    _, var_far = post.predict(np.full((1, 2), 50.0))
+    assert var_far[0] == pytest.approx(hp.signal_variance), "far from data the variance is not k(x, x)"
+
+
+def test_posterior_requires_prior_mean_at_new_points_when_beta_nonzero() -> None:
+    X, y = _data(10, 2, seed=7)
+    post = GPPosterior(X, y, _model_mean(X), HP_SE, 0.5)
+    with pytest.raises(ValueError, match="prior_mean_new"):
+        post.predict(X[:3])
+
+
+# --- likelihood (eq. 15) -----------------------------------------------------------------------------------
+@pytest.mark.parametrize("hp", [HP_SE, HP_ARD], ids=["se", "se_ard"])
+@pytest.mark.parametrize("beta", [0.0, 0.6])
+def test_log_marginal_likelihood_equals_multivariate_normal_logpdf(hp: Hyperparameters, beta: float) -> None:
+    X, y = _data(25, 3, seed=8)
+    m = _model_mean(X)
+    got = log_marginal_likelihood(X, y, m, hp, beta)
+    ref = multivariate_normal(beta * m, _ky(X, hp)).logpdf(y)
+    assert got == pytest.approx(ref, rel=1e-10), f"eq. 15 = {got}, N(beta m, K + noise I).logpdf = {ref}"
+
+
+@pytest.mark.parametrize("hp", [HP_SE, HP_ARD], ids=["se", "se_ard"])
+def test_log_marginal_likelihood_equals_sklearn_for_zero_mean(hp: Hyperparameters) -> None:
+    X, y = _data(25, 3, seed=9)
+    got = log_marginal_likelihood(X, y, None, hp, 0.0)
+    ref = _sklearn_fixed(hp, X, y).log_marginal_likelihood_value_
+    assert got == pytest.approx(ref, rel=1e-10), f"eq. 15 (beta = 0) = {got}, sklearn = {ref}"
+
+
+# --- analytic gradient -------------------------------------------------------------------------------------
+def _fd_grad(theta: np.ndarray, *args, h: float = 1e-6) -> np.ndarray:
+    grad = np.empty_like(theta)
+    for i in range(theta.size):
+        e = np.zeros_like(theta)
+        e[i] = h
+        grad[i] = (
+            _negative_lml_and_grad(theta + e, *args)[0] - _negative_lml_and_grad(theta - e, *args)[0]
+        ) / (2 * h)
+    return grad
+
+
+@pytest.mark.parametrize("kernel", ["se", "se_ard"])
+@pytest.mark.parametrize("mean_case", ["boa", "interior_beta", "clipped_beta"])
+def test_analytic_gradient_matches_finite_differences(kernel: str, mean_case: str) -> None:
+    X, y = _data(20, 3, seed=10)
+    m = {"boa": None, "interior_beta": 0.5 * _model_mean(X), "clipped_beta": -_model_mean(X)}[mean_case]
+    if mean_case == "interior_beta":
+        y = y + 0.4 * m
+    hp = HP_SE if kernel == "se" else HP_ARD
+    theta = _hp_to_theta(hp)
+    D2 = _pairwise_sq_diffs(X, kernel)
+    value, grad = _negative_lml_and_grad(theta, D2, y, m)
+    assert value == pytest.approx(
+        -log_marginal_likelihood(
+            X, y, m, hp, 0.0 if m is None else profiled_beta(cho_factor(_ky(X, hp)), y, m)[0]
+        ),
+        rel=1e-10,
+    ), "objective is not -eq. 15 at the profiled beta"
+    fd = _fd_grad(theta, D2, y, m)
+    np.testing.assert_allclose(
+        grad, fd, rtol=1e-5, atol=1e-6, err_msg=f"gradient wrong ({kernel}, {mean_case})"
+    )
+
+
+# --- beta (eq. 16) -----------------------------------------------------------------------------------------
+def test_profiled_beta_equals_eq16_with_numpy_solve() -> None:
+    X, y = _data(25, 3, seed=11)
+    m = _model_mean(X)
+    y = y + 0.5 * m
+    Ky = _ky(X, HP_SE)
+    expected = (y @ np.linalg.solve(Ky, m)) / (m @ np.linalg.solve(Ky, m))
+    assert 0 < expected < 1, "test set-up: eq. 16 should be interior here"
+    beta, clipped = profiled_beta(cho_factor(Ky), y, m)
+    assert beta == pytest.approx(expected, rel=1e-10), f"beta = {beta}, eq. 16 = {expected}"
+    assert not clipped, "interior beta reported as clipped"
+
+
+def test_profiled_beta_clips_to_unit_interval_and_handles_zero_mean() -> None:
+    X, _ = _data(15, 2, seed=12)
+    m = _model_mean(X)
+    factor = cho_factor(_ky(X, HP_SE))
+    assert profiled_beta(factor, -m, m) == (0.0, True), "y = -m should give beta = 0, clipped"
+    assert profiled_beta(factor, 3 * m, m) == (1.0, True), "y = 3m should give beta = 1, clipped"
+    assert profiled_beta(factor, m, np.zeros(15)) == (0.0, True), "m = 0 should give (0.0, True)"
+    beta, clipped = profiled_beta(factor, 0.25 * m * 1e-200, m * 1e-200)
+    assert beta == pytest.approx(0.25) and not clipped, "eq. 16 is not scale invariant for a tiny m"
+
+
+def test_fit_gp_recovers_known_beta() -> None:
+    rng = np.random.default_rng(13)
+    X = rng.uniform(-1, 1, (60, 2))
+    m = _model_mean(X)
+    y = 0.6 * m + _sample_gp(X, Hyperparameters(0.01, np.array([0.4]), 1e-4), rng)
+    fit = fit_gp(X, y, m, restarts=3, rng=0)
+    assert abs(fit.beta - 0.6) < 0.05, f"fitted beta {fit.beta}, true 0.6"
+    assert not fit.beta_clipped
+
+
+def test_fit_gp_clips_beta() -> None:
+    X, y = _data(20, 2, seed=14)
+    m = _model_mean(X)
+    low = fit_gp(X, -m, m, restarts=2, rng=0)
+    high = fit_gp(X, 3 * m, m, restarts=2, rng=0)
+    assert (low.beta, low.beta_clipped) == (0.0, True), f"y = -m: beta {low.beta}, clipped {low.beta_clipped}"
+    assert (high.beta, high.beta_clipped) == (1.0, True), (
+        f"y = 3m: beta {high.beta}, clipped {high.beta_clipped}"
+    )
+
+
+# --- fitting (max of eq. 15) -------------------------------------------------------------------------------
+@pytest.mark.parametrize("kernel", ["se", "se_ard"])
+def test_fit_gp_is_at_least_as_good_as_sklearn(kernel: str) -> None:
+    rng = np.random.default_rng(15)
+    d = 3
+    X = rng.uniform(-1, 1, (40, d))
+    y = _sample_gp(X, Hyperparameters(1.5, np.array([0.5, 0.8, 1.2]), 0.01), rng)
+    fit = fit_gp(X, y, kernel=kernel, restarts=5, rng=1)
+
+    ls0 = 1.0 if kernel == "se" else np.ones(d)
+    sk_kernel = C(1.0, SIGNAL_VARIANCE_BOUNDS) * RBF(ls0, LENGTH_SCALE_BOUNDS) + WhiteKernel(
+        0.1, NOISE_VARIANCE_BOUNDS
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        sk = GaussianProcessRegressor(
+            kernel=sk_kernel, alpha=0.0, n_restarts_optimizer=4, normalize_y=False, random_state=0
+        ).fit(X, y)
+    k = sk.kernel_
+    sk_hp = Hyperparameters(k.k1.k1.constant_value, np.atleast_1d(k.k1.k2.length_scale), k.k2.noise_level)
+    sk_lml = log_marginal_likelihood(X, y, None, sk_hp, 0.0)
+    assert sk_lml == pytest.approx(sk.log_marginal_likelihood_value_, rel=1e-8), "LML conventions differ"
+    assert fit.log_marginal_likelihood >= sk_lml - 1e-6, (
+        f"fit_gp LML {fit.log_marginal_likelihood} worse than sklearn's {sk_lml}"
+    )
+    assert fit.log_marginal_likelihood == pytest.approx(
+        log_marginal_likelihood(X, y, None, fit.hyperparameters, 0.0), rel=1e-12
+    ), "GPFit.log_marginal_likelihood is not eq. 15 at the fitted hyperparameters"
+    assert fit.beta == 0.0 and not fit.beta_clipped, "BOA fit must have beta = 0"
+
+
+def test_fit_gp_recovers_known_length_scale() -> None:
+    rng = np.random.default_rng(16)
+    true = Hyperparameters(1.0, np.array([0.4]), 0.01)
+    X = rng.uniform(-1, 1, (150, 2))
+    y = _sample_gp(X, true, rng)
+    fit = fit_gp(X, y, restarts=3, rng=0)
+    ratio = fit.hyperparameters.length_scales[0] / 0.4
+    assert 1 / 1.5 < ratio < 1.5, f"fitted length scale {fit.hyperparameters.length_scales[0]}, true 0.4"
+    assert fit.hyperparameters.noise_variance == pytest.approx(0.01, rel=0.6), "noise variance far off"
+
+
+def test_fit_gp_with_a_single_observation() -> None:
+    for prior_mean in (None, np.array([0.7])):
+        fit = fit_gp(np.array([[0.2, -0.3]]), np.array([1.3]), prior_mean, restarts=3, rng=0)
+        hp = fit.hyperparameters
+        assert np.isfinite(fit.log_marginal_likelihood), "n = 1 fit has a non-finite likelihood"
+        assert np.all(np.isfinite(hp.length_scales)) and hp.signal_variance > 0 and hp.noise_variance > 0
+        post = GPPosterior(np.array([[0.2, -0.3]]), np.array([1.3]), prior_mean, hp, fit.beta)
+        mean, var = post.predict(np.zeros((2, 2)), None if prior_mean is None else np.zeros(2))
+        assert np.all(np.isfinite(mean)) and np.all(np.isfinite(var)), "n = 1 posterior not finite"
+
+
+def test_fit_gp_warm_start_and_bounds() -> None:
+    X, y = _data(25, 3, seed=17)
+    first = fit_gp(X, y, restarts=3, rng=0)
+    warm = fit_gp(X, y, restarts=1, initial=first)
+    assert isinstance(warm, GPFit)
+    assert warm.log_marginal_likelihood >= first.log_marginal_likelihood - 1e-6, "warm start lost the optimum"
+    ard = fit_gp(X, y, kernel="se_ard", restarts=1, initial=first)  # kernel switched: scale repeated
+    assert ard.hyperparameters.length_scales.shape == (3,)
+    hp = ard.hyperparameters
+    assert (
+        LENGTH_SCALE_BOUNDS[0] <= hp.length_scales.min() and hp.length_scales.max() <= LENGTH_SCALE_BOUNDS[1]
+    )
+    assert NOISE_VARIANCE_BOUNDS[0] <= hp.noise_variance <= NOISE_VARIANCE_BOUNDS[1]
+
+
+def test_fit_gp_survives_duplicate_points() -> None:
+    X, y = _data(10, 2, seed=18)
+    X = np.vstack([X, X, X])
+    y = np.concatenate([y, y, y])  # identical repeats: the likelihood pushes noise to its lower bound
+    fit = fit_gp(X, y, restarts=3, rng=0)
+    assert np.isfinite(fit.log_marginal_likelihood)
+    mean, var = GPPosterior(X, y, None, fit.hyperparameters, 0.0).predict(X[:10])
+    np.testing.assert_allclose(mean, y[:10], atol=1e-2, err_msg="posterior mean does not interpolate repeats")
+    assert np.all(var >= 0)
+
+
+def test_fit_gp_rejects_bad_input() -> None:
+    X, y = _data(5, 2, seed=19)
+    with pytest.raises(ValueError, match="kernel"):
+        fit_gp(X, y, kernel="matern")
+    with pytest.raises(ValueError, match="y must have shape"):
+        fit_gp(X, y[:3])
+    with pytest.raises(ValueError, match="NaN"):
+        fit_gp(X, np.full(5, np.nan))
+
+
+def test_hyperparameters_and_fits_compare_by_value() -> None:
+    a = Hyperparameters(1.0, np.array([0.5, 0.7]), 0.1)
+    b = Hyperparameters(1.0, [0.5, 0.7], 0.1)
+    assert a == b and hash(a) == hash(b), "equal hyperparameters do not compare equal"
+    assert a != Hyperparameters(1.0, np.array([0.5]), 0.1)
+    assert GPFit(a, 0.0, False, -1.0) == GPFit(b, 0.0, False, -1.0)
+
+
+def test_fixed_gp_fit_profiles_beta_at_given_hyperparameters() -> None:
+    X, y = _data(20, 2, seed=20)
+    m = _model_mean(X)
+    y = y + 0.5 * m
+    fit = fixed_gp_fit(X, y, m, HP_SE)
+    Ky = _ky(X, HP_SE)
+    expected = (y @ np.linalg.solve(Ky, m)) / (m @ np.linalg.solve(Ky, m))
+    assert fit.hyperparameters == HP_SE, "fixed_gp_fit changed the hyperparameters"
+    assert fit.beta == pytest.approx(expected, rel=1e-10) and not fit.beta_clipped, "beta is not eq. 16"
+    assert fit.log_marginal_likelihood == pytest.approx(log_marginal_likelihood(X, y, m, HP_SE, fit.beta))
+    boa = fixed_gp_fit(X, y, None, HP_SE)
+    assert (boa.beta, boa.beta_clipped) == (0.0, False), "BOA fixed fit must have beta = 0"
