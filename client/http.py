@@ -106,6 +106,11 @@ class Study:
         body = AskRequest(worker_id=worker_id, lease_seconds=lease_seconds).model_dump()
         return Trial.model_validate(self.client.request("POST", self._path("/ask"), json=body, idempotent=False))
 
+    def add_trial(self, theta, worker_id: str = "anonymous", lease_seconds: float = 60.0) -> Trial:
+        """A running trial with a theta of your choosing, to be told like any other."""
+        body = {"theta": [float(v) for v in theta], "worker_id": worker_id, "lease_seconds": lease_seconds}
+        return Trial.model_validate(self.client.request("POST", self._path("/trials"), json=body, idempotent=False))
+
     def tell(self, trial: Trial | int, ret: float, trajectory: Trajectory | dict | None = None) -> Trial:
         """Complete a trial with its return and trajectory (safe to retry)."""
         trial_id = trial if isinstance(trial, int) else trial.id
@@ -140,5 +145,6 @@ class Study:
                 return None
             raise
 
-    def summary(self) -> StudySummary:
-        return StudySummary.model_validate(self.client.request("GET", self._path()))
+    def summary(self) -> StudyView:
+        """Counts, the best return so far and the spec."""
+        return StudyView.model_validate(self.client.request("GET", self._path()))

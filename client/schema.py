@@ -282,6 +282,12 @@ class AskRequest(_Strict):
     lease_seconds: Annotated[float, Field(gt=0, le=86_400, allow_inf_nan=False)] = 60.0
 
 
+class AddTrialRequest(AskRequest):
+    """A trial with a theta of the user's choosing."""
+
+    theta: list[FiniteFloat] = Field(min_length=1, max_length=65_536)
+
+
 class TellRequest(_Strict):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, populate_by_name=True)
 

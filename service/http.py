@@ -11,10 +11,12 @@ from __future__ import annotations
 from contextlib import asynccontextmanager
 
 from fastapi import Body, FastAPI, Path, Query, Request
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
 from client.schema import (
     STUDY_NAME_PATTERN,
+    AddTrialRequest,
     AskRequest,
     FailRequest,
     StudySpec,
@@ -104,6 +106,12 @@ def create_app(studies: Studies, lease_check_seconds: float = 1.0) -> FastAPI:
     async def conflict(request: Request, exc: Conflict):
         return error(409, "conflict", str(exc))
 
+    @app.exception_handler(RequestValidationError)
+    async def unprocessable(request: Request, exc: RequestValidationError):
+        # Field, reason and type only: echoing the input back could be large, or not JSON at all (NaN).
+        detail = [{"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")} for e in exc.errors()]
+        return JSONResponse({"detail": detail, "code": "invalid"}, status_code=422)
+
     @app.exception_handler(InvalidRequest)
     async def invalid(request: Request, exc: InvalidRequest):
         return error(422, "invalid", str(exc))
@@ -134,6 +142,11 @@ def create_app(studies: Studies, lease_check_seconds: float = 1.0) -> FastAPI:
         """A new running trial holding the next theta (expected improvement under the MBOA/BOA GP)."""
         request = request or AskRequest()
         return trial_view(studies.ask(name, request.worker_id, request.lease_seconds))
+
+    @app.post("/v1/studies/{name}/trials", tags=["trials"], response_model=Trial, response_model_by_alias=True)
+    def add_trial(request: AddTrialRequest, name: str = StudyName):
+        """A running trial with a theta of your choosing (a known controller, say), told like any other."""
+        return trial_view(studies.add_trial(name, request.theta, request.worker_id, request.lease_seconds))
 
     @app.post(
         "/v1/studies/{name}/trials/{trial_id}/tell",

@@ -202,12 +202,7 @@ class Studies:
         state = self.get(name)
         with state.lock:
             self._expire(state, self.clock())
-            limit = state.spec.max_trials
-            if limit is not None and state.count("complete") + state.count("running") >= limit:
-                raise StudyFinished(
-                    f"study {name!r} has reached max_trials={limit} "
-                    f"({state.count('complete')} complete, {state.count('running')} running)"
-                )
+            self._check_budget(state)
             trial_id = max(state.trials, default=-1) + 1
             suggestion = state.optimizer.ask(trial_id)
             now = self.clock()
@@ -247,6 +242,35 @@ class Studies:
                     state.optimizer.add_running(parent.id, parent.theta)
                     state.optimizer.abandon(parent.id, requeue=True)
                 raise
+            state.trials[trial_id] = trial
+            return trial
+
+    def add_trial(
+        self, name: str, theta: list[float], worker_id: str = "anonymous", lease_seconds: float = 60.0
+    ) -> TrialRecord:
+        """A running trial with a theta the user chose (e.g. a hand-designed controller), told like any other."""
+        state = self.get(name)
+        theta = np.asarray(theta, dtype=float)
+        if theta.shape != (state.spec.n_params,):
+            raise InvalidRequest(f"theta has {theta.size} values; study {name!r} has {state.spec.n_params} parameters")
+        if not np.all(np.isfinite(theta)) or np.abs(theta).max() > 1.0:
+            raise InvalidRequest("theta must be finite and inside the search box [-1, 1]^d")
+        with state.lock:
+            self._check_budget(state)
+            trial_id = max(state.trials, default=-1) + 1
+            now = self.clock()
+            trial = TrialRecord(
+                study=name,
+                id=trial_id,
+                theta=theta,
+                state="running",
+                created_at=now,
+                worker_id=worker_id,
+                lease_deadline=now + lease_seconds,
+                info_json=json.dumps({"source": "user", "lease_seconds": lease_seconds}),
+            )
+            self.store.insert_trial(trial)
+            state.optimizer.add_running(trial_id, theta)
             state.trials[trial_id] = trial
             return trial
 
@@ -327,6 +351,15 @@ class Studies:
             for trial in held:
                 self._end(state, trial, "failed", f"worker {worker_id} is gone")
             return held
+
+    @staticmethod
+    def _check_budget(state: StudyState) -> None:
+        limit = state.spec.max_trials
+        if limit is not None and state.count("complete") + state.count("running") >= limit:
+            raise StudyFinished(
+                f"study {state.spec.name!r} has reached max_trials={limit} "
+                f"({state.count('complete')} complete, {state.count('running')} running)"
+            )
 
     def _end(self, state: StudyState, trial: TrialRecord, new_state: str, reason: str) -> None:
         info = json.loads(trial.info_json)
