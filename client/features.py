@@ -202,3 +202,111 @@ def validate_features(texts: list[str], state_size: int, action_size: int, allow
             FeatureSet([text], state_size, action_size, allowed_sources)
         except FeatureError as error:
             raise FeatureError(f"[{position}] {error}") from None
+
+
+class LinearCombination:
+    """``features(s, a, s') @ weights`` evaluated without forming the feature matrix.
+
+    The hot path of a model rollout (eq. 11 through the linear models of eq. 18): every base term without
+    sin/cos is a linear function of u = [s, a, s'] (ds = s' - s), so the plain terms and the constant fold
+    into one matrix product, the absolute values into ``|u @ A| @ W_abs`` and the products into
+    ``((u @ P) * (u @ Q)) @ W_prod``. Feature sets with sin/cos terms fall back to the general evaluation.
+
+    Parameters
+    ----------
+    features
+        The compiled feature set.
+    weights
+        Shape (n_features,) or (n_features, K).
+    """
+
+    def __init__(self, features: FeatureSet, weights: np.ndarray):
+        weights = np.asarray(weights, dtype=float)
+        self._vector = weights.ndim == 1
+        weights = weights.reshape(len(features), 1 if weights.ndim == 1 else weights.shape[-1])
+        self._features, self._weights = features, weights
+        self._general = any(t.function != "id" for f in features.features for t in f.terms)
+        if self._general:
+            return
+        sizes = {"s": 0, "a": 0, "s'": 0}
+        for f in features.features:
+            for t in f.terms:
+                for src in ("s", "s'") if t.source == "ds" else (t.source,):
+                    sizes[src] = max(sizes[src], t.index + 1)
+        # Which raw inputs make up u, and the offset of each in it. Full widths are taken from the inputs
+        # at call time, so record only which sources are needed.
+        self._sources = [src for src in ("s", "a", "s'") if sizes[src] > 0]
+        self._pick = tuple(("s", "a", "s'").index(src) for src in self._sources)
+        self._max_index = sizes
+        self._layout: dict[str, int] | None = None
+        self._built_for: tuple[int, ...] | None = None
+
+    def _build(self, widths: dict[str, int]) -> None:
+        offsets, total = {}, 0
+        for src in self._sources:
+            offsets[src], total = total, total + widths[src]
+
+        def column(term: Term) -> np.ndarray:
+            e = np.zeros(total)
+            if term.source == "ds":
+                e[offsets["s'"] + term.index] += 1.0
+                e[offsets["s"] + term.index] -= 1.0
+            else:
+                e[offsets[term.source] + term.index] = 1.0
+            return e
+
+        K = self._weights.shape[1]
+        linear, constant = np.zeros((total, K)), np.zeros(K)
+        abs_args, abs_weights, left, right, prod_weights = [], [], [], [], []
+        for f, w in zip(self._features.features, self._weights, strict=True):
+            if f.kind == KIND_CONSTANT:
+                constant += w
+            elif f.kind == KIND_TERM:
+                linear += np.outer(column(f.terms[0]), w)
+            elif f.kind == KIND_ABS:
+                abs_args.append(column(f.terms[0]))
+                abs_weights.append(w)
+            else:
+                left.append(column(f.terms[0]))
+                right.append(column(f.terms[1]))
+                prod_weights.append(w)
+        # The constant rides along as a column of ones at the end of u, so it costs no extra addition.
+        self._with_ones = bool(np.any(constant))
+        if self._with_ones:
+            linear = np.vstack([linear, constant[None, :]])
+        self._linear = linear if np.any(linear) else None
+        self._constant = constant
+        self._ones: np.ndarray | None = None
+        self._abs = (np.array(abs_args).T, np.array(abs_weights)) if abs_args else None
+        self._prod = (np.array(left).T, np.array(right).T, np.array(prod_weights)) if left else None
+
+    def __call__(self, s=None, a=None, s_next=None) -> np.ndarray:
+        if self._general:
+            out = self._features(s=s, a=a, s_next=s_next) @ self._weights
+            return out[..., 0] if self._vector else out
+        given = (s, a, s_next)
+        parts = [given[k] for k in self._pick]
+        if self._built_for is None:
+            self._build({src: p.shape[-1] for src, p in zip(self._sources, parts, strict=True)})
+            self._built_for = tuple(p.shape[-1] for p in parts)
+        if not parts:
+            shape = next(x.shape[:-1] for x in given if x is not None)
+            out = np.broadcast_to(self._constant, shape + self._constant.shape).copy()
+            return out[..., 0] if self._vector else out
+        if self._with_ones:
+            if self._ones is None or self._ones.shape[:-1] != parts[0].shape[:-1]:
+                self._ones = np.ones(parts[0].shape[:-1] + (1,))
+            u = np.concatenate(parts + [self._ones], axis=-1)
+            raw = u[..., :-1]
+        else:
+            u = raw = parts[0] if len(parts) == 1 else np.concatenate(parts, axis=-1)
+        out = None if self._linear is None else u @ self._linear
+        if self._abs is not None:
+            piece = np.abs(raw @ self._abs[0]) @ self._abs[1]
+            out = piece if out is None else out + piece
+        if self._prod is not None:
+            piece = ((raw @ self._prod[0]) * (raw @ self._prod[1])) @ self._prod[2]
+            out = piece if out is None else out + piece
+        if out is None:
+            out = np.zeros(raw.shape[:-1] + self._constant.shape)
+        return out[..., 0] if self._vector else out

@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.special import expit
 
-from client.features import FeatureSet
+from client.features import KIND_CONSTANT, KIND_TERM, FeatureSet
 from client.schema import POLICY_SOURCES, PolicySpec
 
 
@@ -62,6 +62,33 @@ class Policy:
         phi = self.phi(observations)
         blocks = thetas.reshape(thetas.shape[:-1] + (self.action_size, self.n_features))
         return self.gain * np.matmul(blocks, phi[..., :, None])[..., 0]
+
+    def linear_form(self, thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """When phi is made of plain ``s`` terms and the constant, the activation is affine in the raw
+        observation: ``gain * theta_k . phi(s) = weights_k . s + bias_k``. Returns (weights (..., A, S),
+        bias (..., A)) for a batch of thetas, or None for features with |.|, products or sin/cos."""
+        if any(f.kind not in (KIND_CONSTANT, KIND_TERM) or f.terms[0].function != "id" for f in self.features.features):
+            return None
+        projection = np.zeros((self.n_features, self.observation_size))  # phi = projection @ (s / scale) + offset
+        offset = np.zeros(self.n_features)
+        for k, f in enumerate(self.features.features):
+            if f.kind == KIND_CONSTANT:
+                offset[k] = 1.0
+            else:
+                projection[k, f.terms[0].index] = 1.0
+        blocks = thetas.reshape(thetas.shape[:-1] + (self.action_size, self.n_features))
+        weights = self.gain * (blocks @ projection) * self.inverse_scale
+        return weights, self.gain * (blocks @ offset)
+
+    def act_linear(
+        self, weights: np.ndarray, bias: np.ndarray, observations: np.ndarray, noise: np.ndarray
+    ) -> np.ndarray:
+        """``act`` for the affine form returned by ``linear_form``: the same policy, fewer operations."""
+        # (weights * s) summed over s by a product with ones: the fastest row-wise dot for small batches.
+        activation = (weights * observations[..., None, :]) @ np.ones(observations.shape[-1]) + bias
+        if self.family == "linear_gaussian":
+            return np.minimum(np.maximum(activation + self.noise_std * noise, self.low), self.high)
+        return np.where(noise < expit(activation), self.high, self.low)
 
     def act(self, thetas: np.ndarray, observations: np.ndarray, noise: np.ndarray) -> np.ndarray:
         """Actions for a batch: thetas (..., d), observations (..., S), noise (..., A) broadcast together."""

@@ -148,7 +148,7 @@ class AcquisitionSpec(_Strict):
     kind: Literal["log_ei", "ei"] = "log_ei"
     optimizer: Literal["direct"] = "direct"
     budget: int = Field(default=400, ge=1, le=100_000)
-    locally_biased: bool = True
+    locally_biased: bool = False
 
 
 class InitialDesign(_Strict):

@@ -170,7 +170,15 @@ def test_feature_error_is_a_value_error_and_non_strings_are_rejected() -> None:
 
 @pytest.mark.parametrize(
     ("text", "size"),
-    [("s[3]", 3), ("a[2]", 2), ("s'[3]", 3), ("ds[10]", 3), ("|s[5]|", 3), ("s[0]*a[2]", 2), ("cos(s[3])", 3)],
+    [
+        ("s[3]", 3),
+        ("a[2]", 2),
+        ("s'[3]", 3),
+        ("ds[10]", 3),
+        ("|s[5]|", 3),
+        ("s[0]*a[2]", 2),
+        ("cos(s[3])", 3),
+    ],
 )
 def test_out_of_range_index_raises_naming_the_feature(text: str, size: int) -> None:
     with pytest.raises(FeatureError) as info:
@@ -191,7 +199,9 @@ def test_out_of_range_index_raises_naming_the_feature(text: str, size: int) -> N
         ("a[0]*ds[0]", ("s", "a"), "ds"),
     ],
 )
-def test_disallowed_source_raises_naming_the_feature(text: str, allowed: tuple[str, ...], bad_source: str) -> None:
+def test_disallowed_source_raises_naming_the_feature(
+    text: str, allowed: tuple[str, ...], bad_source: str
+) -> None:
     with pytest.raises(FeatureError) as info:
         FeatureSet([text], S, A, allowed)
     message = str(info.value)

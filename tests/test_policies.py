@@ -108,7 +108,9 @@ def test_linear_gaussian_actions_are_clipped_at_the_bounds() -> None:
     z = rng.normal(scale=2.0, size=(400, 2))
     x = s / np.array([2.0, 0.5, 4.0])
     phi = _phi(x)
-    raw = np.stack([1.7 * np.sum(thetas[:, k * 4 : (k + 1) * 4] * phi, axis=1) + z[:, k] for k in range(2)], 1)
+    raw = np.stack(
+        [1.7 * np.sum(thetas[:, k * 4 : (k + 1) * 4] * phi, axis=1) + z[:, k] for k in range(2)], 1
+    )
     action = policy.act(thetas, s, z)
     np.testing.assert_allclose(action, np.clip(raw, low, high), rtol=1e-13, atol=1e-13, err_msg="clipping")
     assert np.all(action >= low) and np.all(action <= high), "an action is outside [low, high]"

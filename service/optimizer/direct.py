@@ -9,10 +9,10 @@ The algorithm is exactly DIRECT; only the order of the work inside an iteration 
 all of their new sample points (``c +- delta * e_i`` along each longest side), evaluates them with a
 single call of the batch objective, and only then trisects the rectangles. The selection of one
 iteration never depends on values sampled in the same iteration, so this grouping changes nothing but
-the number of Python calls. MBOA needs it because its acquisition function (expected improvement over a
-Monte-Carlo rollout of a learned model, paper section 4 and ``DESIGN.md`` section 5 step 5) is cheap per
-point only when many points are evaluated together; :func:`scipy.optimize.direct` calls its objective
-once per point.
+the number of Python calls. MBOA needs this because its acquisition function (expected improvement, eq. 6
+of the paper, over a GP whose prior mean is a Monte-Carlo rollout of a learned model, eq. 11; maximized
+with DIRECT on [-1, 1]^d as in paper section 4.1 and ``DESIGN.md`` section 5 step 5) is cheap per point only
+when many points are evaluated together. :func:`scipy.optimize.direct` calls its objective once per point.
 
 Conventions, following the DIRECT 2.0.4 code of Gablonsky on which :func:`scipy.optimize.direct` is
 built:
@@ -22,13 +22,22 @@ built:
 * Rectangle size: original DIRECT (``locally_biased=False``) measures a rectangle by half its diagonal
   and selects every rectangle of a size group whose value ties the group's minimum. DIRECT-L
   (``locally_biased=True``) measures it by its longest side, so rectangles are grouped by their longest
-  side only, and selects at most one rectangle (the lowest value, then the oldest) per group.
+  side only, and selects at most one rectangle (the lowest value, then the oldest) per group. Ties in
+  the original variant are exact equality (DIRECT 2.0.4 uses an absolute 1e-13).
 * A group minimum ``j`` is potentially optimal when no larger group has a value ``<= f_j`` and some
-  rate of change ``K`` satisfies ``max_{smaller i} (f_j - f_i) / (d_j - d_i) <= K <=
+  rate of change ``K >= 0`` satisfies ``max_{smaller i} (f_j - f_i) / (d_j - d_i) <= K <=
   min_{larger i} (f_i - f_j) / (d_i - d_j)`` and ``f_j - K d_j <= f_min - eps |f_min|``.
 * When a rectangle is divided, ``w_i = min(f(c + delta e_i), f(c - delta e_i))`` is computed for its
   longest dimensions; it is split first along the dimension with the smallest ``w_i`` (ties: lowest
   dimension index), so the two children of the best dimension keep the largest boxes.
+
+:func:`scipy.optimize.direct` (1.9 to at least 1.17) departs from this rule. In its ``DIRChoose``, the
+rejection of a group minimum that fails the convex-hull test sits behind ``if (logfile)``, so with logging
+off such rectangles are divided anyway, and the epsilon test is skipped for them. SciPy's own DIRECT PR
+#14300 noted the symptom ("logging changes the algorithm output"). As a result scipy divides somewhat more
+rectangles per iteration than the published algorithm, and its sample points drift away from ours after
+a few iterations. This module follows the published rule. scipy also overruns ``maxfun`` by up to one
+iteration, while this module never exceeds its budget.
 
 References
 ----------
@@ -278,7 +287,8 @@ def direct_minimize(
     max_iter = np.inf if max_iterations is None else int(max_iterations)
     eps = float(eps)
 
-    # One rectangle per evaluated point: rectangle r has centre[r] (unit cube) and value[r].
+    # One rectangle per evaluated point, in evaluation order: rectangle r has centre centres[r] (unit
+    # cube), side levels levels[r] and search value clean[r].
     centres = np.empty((budget, d))
     levels = np.zeros((budget, d), dtype=np.int64)
     min_level = np.zeros(budget, dtype=np.int64)  # level of the longest side(s)
@@ -316,48 +326,48 @@ def direct_minimize(
             clean[:n][bad[:n]] = worst
         return clean[sl]
 
-    # Iteration 1: the centre, plus its division along every dimension when it fits.
-    centre = np.full((1, d), 0.5)
+    # Iteration 1 divides rectangle 0 (the whole box) along every dimension and evaluates its centre in
+    # the same batch; if that does not fit into the budget, the centre alone is evaluated.
+    centres[0] = 0.5
     selected = np.zeros(1, dtype=np.int64)
-    if 1 + 2 * d > budget:
-        evaluate(centre)
+    prepend = 1 + 2 * d <= budget  # the centre still has to be evaluated with the first batch
+    if not prepend:
+        evaluate(centres[:1].copy())
         selected = selected[:0]
-    prepend = 1 + 2 * d <= budget
 
     while selected.size:
         # ----- division of the selected rectangles, vectorized over rectangles and candidates -----
-        L = levels[selected]  # (k, d)
+        lev = levels[selected]  # (k, d)
         m = min_level[selected]
-        longest = L == m[:, None]
+        longest = lev == m[:, None]
         rows, dims = np.nonzero(longest)  # one pair per candidate dimension, grouped by rectangle
         p = rows.size
         delta = 3.0 ** (-(m[rows] + 1).astype(float))
-        base = centres[selected][rows] if not prepend else np.full((p, d), 0.5)
-        new = np.repeat(base, 2, axis=0)  # (2p, d): c + delta e_i, c - delta e_i, ...
+        new = np.repeat(centres[selected[rows]], 2, axis=0)  # (2p, d): c + delta e_i, c - delta e_i, ...
         ar = np.arange(p)
         new[2 * ar, dims] += delta
         new[2 * ar + 1, dims] -= delta
         first_new = n + (1 if prepend else 0)
-        f_new = evaluate(np.vstack([centre, new]) if prepend else new)
+        f_new = evaluate(np.vstack([centres[:1], new]) if prepend else new)
         if prepend:
             f_new = f_new[1:]
             prepend = False
         w = np.minimum(f_new[0::2], f_new[1::2])  # (p,)
 
-        W = np.full(L.shape, np.inf)
-        W[rows, dims] = w
-        order = np.argsort(W, axis=1, kind="stable")  # ties: lowest dimension first
+        w_all = np.full(lev.shape, np.inf)  # +inf on the sides that are not split
+        w_all[rows, dims] = w
+        order = np.argsort(w_all, axis=1, kind="stable")  # ties: lowest dimension first
         rank = np.empty_like(order)
         np.put_along_axis(rank, order, np.arange(d)[None, :], axis=1)
         # Child along the dimension of rank q: +1 on every longest dimension of rank <= q.
         inc = longest[rows] & (rank[rows] <= rank[rows, dims][:, None])
-        child_levels = np.repeat(L[rows] + inc, 2, axis=0)
+        child_levels = np.repeat(lev[rows] + inc, 2, axis=0)
         child_min = child_levels.min(axis=1)
         ch = slice(first_new, first_new + 2 * p)
         levels[ch] = child_levels
         min_level[ch] = child_min
         keys[ch] = group_key(child_levels, child_min)
-        parent_levels = L + longest
+        parent_levels = lev + longest
         parent_min = parent_levels.min(axis=1)
         levels[selected] = parent_levels
         min_level[selected] = parent_min

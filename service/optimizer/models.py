@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from client.features import FeatureSet
+from client.features import FeatureSet, LinearCombination
 
 
 @dataclass(frozen=True)
@@ -45,13 +45,18 @@ class LinearModel:
     reward_residual_std: float
     n_transitions: int
 
+    def __post_init__(self) -> None:
+        # The weighted sums of eq. 18 compiled once (see LinearCombination): the rollouts' hot path.
+        object.__setattr__(self, "_change", LinearCombination(self.transition_features, self.transition_weights.T))
+        object.__setattr__(self, "_reward", LinearCombination(self.reward_features, self.reward_weights))
+
     def next_state(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """s' = s + w . f(s, a) for a batch (eq. 18)."""
-        return states + self.transition_features(s=states, a=actions) @ self.transition_weights.T
+        return states + self._change(s=states, a=actions)
 
     def reward(self, states: np.ndarray, actions: np.ndarray, next_states: np.ndarray) -> np.ndarray:
         """r = w_r . g(s, a, s') for a batch (eq. 18)."""
-        return self.reward_features(s=states, a=actions, s_next=next_states) @ self.reward_weights
+        return self._reward(s=states, a=actions, s_next=next_states)
 
 
 def ridge_least_squares(features: np.ndarray, targets: np.ndarray, ridge: float) -> np.ndarray:

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from client.features import FeatureSet
+from client.features import FeatureSet, LinearCombination
 from client.policies import Policy
 from service.optimizer.models import LinearModel
 
@@ -58,6 +58,10 @@ class Termination:
     below: np.ndarray  # (R,), -inf where the rule has no lower threshold
     rewards: np.ndarray  # (R,)
 
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_values", LinearCombination(self.features, np.eye(len(self.features))))
+        object.__setattr__(self, "_any_below", bool(np.isfinite(self.below).any()))
+
     @classmethod
     def from_rules(cls, features: FeatureSet, rules) -> Termination:
         above = np.array([np.inf if r.above is None else r.above for r in rules], dtype=float)
@@ -66,11 +70,21 @@ class Termination:
 
     def check(self, next_states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(ended, reward of the first rule that fired) for a batch of reached states."""
+        ended, fired = self._fired(next_states)
+        return ended, self.rewards[np.argmax(fired, axis=-1)] if len(self.rewards) else np.zeros(len(ended))
+
+    def _fired(self, next_states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if len(self.rewards) == 0:
-            return np.zeros(next_states.shape[0], dtype=bool), np.zeros(next_states.shape[0])
-        values = self.features(s=next_states)
-        fired = (values > self.above) | (values < self.below)
-        return fired.any(axis=-1), self.rewards[np.argmax(fired, axis=-1)]
+            nothing = np.zeros(next_states.shape[0], dtype=bool)
+            return nothing, nothing[:, None]
+        values = self._values(s=next_states)
+        fired = values > self.above
+        if self._any_below:
+            fired |= values < self.below
+        ended = fired[:, 0].copy()
+        for rule in range(1, fired.shape[1]):  # a few rules: column ORs beat a reduction on small batches
+            ended |= fired[:, rule]
+        return ended, fired
 
 
 def model_mean(
@@ -87,32 +101,48 @@ def model_mean(
     with no further reward.
     """
     thetas = np.atleast_2d(np.asarray(thetas, dtype=float))
+    with np.errstate(over="ignore", invalid="ignore"):
+        return _model_mean(thetas, model, policy, termination, draws, horizon_reward)
+
+
+def _model_mean(thetas, model, policy, termination, draws, horizon_reward) -> np.ndarray:
     M, N = thetas.shape[0], draws.n_rollouts
     returns = np.zeros(M * N)
     active = np.arange(M * N)  # rows still running, as indices into returns
     rollout = np.tile(np.arange(N), M)  # which common-random-number stream each row uses
     theta_rows = np.repeat(thetas, N, axis=0)
+    linear = policy.linear_form(theta_rows)  # the policy as weights . s + bias, when its features allow
     states = draws.initial_states[rollout]
     running_return = np.zeros(M * N)
     last_step = draws.horizon - 1
+    state_ones = np.ones(states.shape[-1])
     for t in range(draws.horizon):
-        actions = policy.act(theta_rows, states, draws.policy_noise[t][rollout])
+        noise = draws.policy_noise[t][rollout]
+        if linear is None:
+            actions = policy.act(theta_rows, states, noise)
+        else:
+            actions = policy.act_linear(linear[0], linear[1], states, noise)
         next_states = model.next_state(states, actions)
         rewards = model.reward(states, actions, next_states)
-        ended, end_reward = termination.check(next_states)
-        diverged = ~np.isfinite(rewards)
-        if diverged.any():
-            ended = ended | diverged
-            end_reward = np.where(diverged, 0.0, end_reward)
-        rewards = np.where(ended, end_reward, rewards)
+        ended, fired = termination._fired(next_states)
+        diverged = ~np.isfinite(rewards + next_states @ state_ones)
+        any_diverged, any_ended = diverged.any(), ended.any()
+        if any_ended or any_diverged:
+            end_reward = termination.rewards[np.argmax(fired, axis=-1)] if any_ended else 0.0
+            if any_diverged:
+                ended = ended | diverged
+                end_reward = np.where(diverged, 0.0, end_reward)
+            rewards = np.where(ended, end_reward, rewards)
         running_return += rewards
         if t == last_step:
             running_return[~ended] += horizon_reward
             break
-        if ended.any():
+        if any_ended or any_diverged:
             returns[active[ended]] = running_return[ended]
             keep = ~ended
             active, rollout, theta_rows = active[keep], rollout[keep], theta_rows[keep]
+            if linear is not None:
+                linear = (linear[0][keep], linear[1][keep])
             states, running_return = next_states[keep], running_return[keep]
             if len(active) == 0:
                 break
