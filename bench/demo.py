@@ -28,9 +28,19 @@ class DemoRecord:
     beta: list[float | None] = field(default_factory=list)
     ask_seconds: list[float | None] = field(default_factory=list)
     trials: list[int] = field(default_factory=list)
+    sources: list[str | None] = field(default_factory=list)
 
-    def add(self, trial: int, ret: float, length: int, beta: float | None, ask_seconds: float | None) -> None:
+    def add(
+        self,
+        trial: int,
+        ret: float,
+        length: int,
+        beta: float | None,
+        ask_seconds: float | None,
+        source: str | None = None,
+    ) -> None:
         self.trials.append(trial)
+        self.sources.append(source)
         self.returns.append(float(ret))
         self.lengths.append(int(length))
         self.beta.append(beta)
@@ -50,7 +60,9 @@ class DemoRecord:
         }
 
 
-def run_in_process(task_name: str, episodes: int, seed: int, algorithm: str = "mboa", on_episode=None) -> DemoRecord:
+def run_in_process(
+    task_name: str, episodes: int, seed: int, algorithm: str = "mboa", on_episode=None
+) -> DemoRecord:
     """The study run sequentially in this process: Optimizer.ask, one episode, Optimizer.tell."""
     from client.policies import Policy
     from client.worker import run_episode
@@ -66,9 +78,13 @@ def run_in_process(task_name: str, episodes: int, seed: int, algorithm: str = "m
     record = DemoRecord()
     for _ in range(episodes):
         suggestion = optimizer.ask()
-        ret, trajectory = run_episode(env, policy, suggestion.theta, rng, spec.model.horizon if spec.model else None)
+        ret, trajectory = run_episode(
+            env, policy, suggestion.theta, rng, spec.model.horizon if spec.model else None
+        )
         optimizer.tell(suggestion.key, ret, trajectory)
-        record.add(suggestion.key, ret, len(trajectory.rewards), suggestion.info.beta, suggestion.info.seconds)
+        record.add(
+            suggestion.key, ret, len(trajectory.rewards), suggestion.info.beta, suggestion.info.seconds
+        )
         if on_episode is not None:
             on_episode(record)
     return record
@@ -98,7 +114,14 @@ def run_with_workers(
         url = f"http://127.0.0.1:{port}"
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         server = subprocess.Popen(
-            [*_mboa_command(), "serve", "--storage", f"sqlite:///{tmp}/mboa.db", "--http", f"127.0.0.1:{port}"],
+            [
+                *_mboa_command(),
+                "serve",
+                "--storage",
+                f"sqlite:///{tmp}/mboa.db",
+                "--http",
+                f"127.0.0.1:{port}",
+            ],
             stdout=subprocess.DEVNULL,
             stderr=open(os.path.join(tmp, "server.log"), "w"),
             env=env,
@@ -116,7 +139,9 @@ def run_with_workers(
                         raise RuntimeError("the demo server did not start") from None
                     time.sleep(0.1)
             name = f"{task_name}-{algorithm}-{seed}"
-            study = client.create_study(task.preset(name=name, algorithm=algorithm, seed=seed, max_trials=episodes))
+            study = client.create_study(
+                task.preset(name=name, algorithm=algorithm, seed=seed, max_trials=episodes)
+            )
             for w in range(workers):
                 processes.append(
                     subprocess.Popen(
@@ -144,12 +169,14 @@ def run_with_workers(
                 for trial in complete:
                     if trial.id not in seen:
                         seen.add(trial.id)
-                        record.add(trial.id, trial.return_, trial.length, trial.beta, trial.ask_seconds)
+                        record.add(
+                            trial.id, trial.return_, trial.length, trial.beta, trial.ask_seconds, trial.source
+                        )
                         if on_episode is not None:
                             on_episode(record)
-                if all(p.poll() is not None for p in processes) and len(seen) < episodes:
-                    if len(study.trials("complete")) == len(seen):
-                        raise RuntimeError("every worker stopped before the study finished")
+                workers_done = all(p.poll() is not None for p in processes)
+                if workers_done and len(seen) < episodes and len(study.trials("complete")) == len(seen):
+                    raise RuntimeError("every worker stopped before the study finished")
                 time.sleep(0.2)
             for p in processes:
                 p.wait(timeout=120)
@@ -181,7 +208,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--algorithm", choices=["mboa", "boa"], default="mboa")
     parser.add_argument(
-        "--workers", type=int, default=0, help="worker processes over HTTP (0: run in this process, deterministic)"
+        "--workers",
+        type=int,
+        default=0,
+        help="worker processes over HTTP (0: run in this process, deterministic)",
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object and nothing else")
 
@@ -192,20 +222,27 @@ def main(args: argparse.Namespace) -> int:
     if not args.json:
         mode = "in-process" if args.workers == 0 else f"server + {args.workers} worker processes over HTTP"
         print(f"MBOA demo: {args.task}, {args.algorithm}, seed {args.seed}, {args.episodes} episodes, {mode}")
-        print(f"{'episode':>7} {'trial':>6} {'return':>10} {'length':>7} {'best':>10} {'beta':>6} {'ask [s]':>8}")
+        print(
+            f"{'episode':>7} {'trial':>6} {'return':>10} {'length':>7} {'best':>10} {'beta':>6} {'ask [s]':>8}"
+        )
         on_episode = _print_line
     if args.workers == 0:
         record = run_in_process(args.task, args.episodes, args.seed, args.algorithm, on_episode)
     else:
-        record = run_with_workers(args.task, args.episodes, args.seed, args.algorithm, args.workers, on_episode)
+        record = run_with_workers(
+            args.task, args.episodes, args.seed, args.algorithm, args.workers, on_episode
+        )
     if args.json:
         print(json.dumps(record.as_json()))
         return 0
-    asks = [s for s in record.ask_seconds if s is not None]
+    asks = [s for s, src in zip(record.ask_seconds, record.sources, strict=True) if src == "acquisition"]
     full = [i + 1 for i, n in enumerate(record.lengths) if n >= max(record.lengths)]
+    ask_text = (
+        f"median ask {np.median(asks):.3f} s, max ask {max(asks):.3f} s" if asks else "no acquisition ask"
+    )
     print(
         f"summary: {len(record.returns)} episodes, best return {record.best:.1f}, longest episode "
-        f"{max(record.lengths)} steps (first at episode {full[0]}), median ask {np.median(asks):.3f} s, "
-        f"max ask {max(asks):.3f} s, wall {time.monotonic() - started:.1f} s"
+        f"{max(record.lengths)} steps (first at episode {full[0]}), {ask_text} (expected improvement), "
+        f"wall {time.monotonic() - started:.1f} s"
     )
     return 0

@@ -57,7 +57,9 @@ class Term:
 def _parse_term(text: str) -> Term:
     match = _TERM_RE.match(text)
     if match is None:
-        raise FeatureError(f"{text!r} is not a base term (expected e.g. 's[0]', 'a[0]', \"s'[1]\", 'ds[2]', 'sin(s[2])')")
+        raise FeatureError(
+            f"{text!r} is not a base term (expected e.g. 's[0]', 'a[0]', \"s'[1]\", 'ds[2]', 'sin(s[2])')"
+        )
     function, fsource, findex, source, index = match.groups()
     if function is not None:
         return Term(fsource, int(findex), function)
@@ -141,7 +143,9 @@ class FeatureSet:
         position = {term: k for k, term in enumerate(order)}
         kinds = np.array([f.kind for f in self.features], dtype=int)
         first = np.array([position[f.terms[0]] if f.terms else 0 for f in self.features], dtype=int)
-        second = np.array([position[f.terms[1]] if len(f.terms) == 2 else 0 for f in self.features], dtype=int)
+        second = np.array(
+            [position[f.terms[1]] if len(f.terms) == 2 else 0 for f in self.features], dtype=int
+        )
         self._constant = np.flatnonzero(kinds == KIND_CONSTANT)
         self._linear = (np.flatnonzero(kinds == KIND_TERM), first[kinds == KIND_TERM])
         self._absolute = (np.flatnonzero(kinds == KIND_ABS), first[kinds == KIND_ABS])
@@ -177,7 +181,9 @@ class FeatureSet:
                 values = np.cos(values)
             columns.append(values)
         terms = (
-            np.concatenate(columns, axis=-1) if len(columns) > 1 else (columns[0] if columns else np.empty(shape + (0,)))
+            np.concatenate(columns, axis=-1)
+            if len(columns) > 1
+            else (columns[0] if columns else np.empty(shape + (0,)))
         )
         out = np.empty(shape + (len(self.features),))
         if len(self._constant):
@@ -195,7 +201,9 @@ class FeatureSet:
         return out
 
 
-def validate_features(texts: list[str], state_size: int, action_size: int, allowed_sources: tuple[str, ...]) -> None:
+def validate_features(
+    texts: list[str], state_size: int, action_size: int, allowed_sources: tuple[str, ...]
+) -> None:
     """Raise FeatureError naming the first feature (by position) that is not valid."""
     for position, text in enumerate(texts):
         try:

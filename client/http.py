@@ -12,7 +12,7 @@ from typing import Any
 
 import httpx
 
-from client.schema import AskRequest, StudySpec, StudySummary, StudyView, Trajectory, TellRequest, Trial
+from client.schema import AskRequest, StudySpec, StudySummary, StudyView, TellRequest, Trajectory, Trial
 
 
 class ServiceError(Exception):
@@ -81,7 +81,9 @@ class Client:
     def create_study(self, spec: StudySpec | dict) -> Study:
         """Create a study, or load it if one with the same spec exists (a different spec is an error)."""
         spec = spec if isinstance(spec, StudySpec) else StudySpec.model_validate(spec)
-        view = StudyView.model_validate(self.request("POST", "/v1/studies", json=spec.model_dump(mode="json")))
+        view = StudyView.model_validate(
+            self.request("POST", "/v1/studies", json=spec.model_dump(mode="json"))
+        )
         return Study(self, view.spec)
 
     def get_study(self, name: str) -> Study:
@@ -104,12 +106,16 @@ class Study:
     def ask(self, worker_id: str = "anonymous", lease_seconds: float = 60.0) -> Trial:
         """A new running trial with the next theta; raises StudyFinishedError when the budget is spent."""
         body = AskRequest(worker_id=worker_id, lease_seconds=lease_seconds).model_dump()
-        return Trial.model_validate(self.client.request("POST", self._path("/ask"), json=body, idempotent=False))
+        return Trial.model_validate(
+            self.client.request("POST", self._path("/ask"), json=body, idempotent=False)
+        )
 
     def add_trial(self, theta, worker_id: str = "anonymous", lease_seconds: float = 60.0) -> Trial:
         """A running trial with a theta of your choosing, to be told like any other."""
         body = {"theta": [float(v) for v in theta], "worker_id": worker_id, "lease_seconds": lease_seconds}
-        return Trial.model_validate(self.client.request("POST", self._path("/trials"), json=body, idempotent=False))
+        return Trial.model_validate(
+            self.client.request("POST", self._path("/trials"), json=body, idempotent=False)
+        )
 
     def tell(self, trial: Trial | int, ret: float, trajectory: Trajectory | dict | None = None) -> Trial:
         """Complete a trial with its return and trajectory (safe to retry)."""
@@ -117,7 +123,9 @@ class Study:
         if isinstance(trajectory, dict):
             trajectory = Trajectory.model_validate(trajectory)
         body = TellRequest(return_=ret, trajectory=trajectory).model_dump(mode="json", by_alias=True)
-        return Trial.model_validate(self.client.request("POST", self._path(f"/trials/{trial_id}/tell"), json=body))
+        return Trial.model_validate(
+            self.client.request("POST", self._path(f"/trials/{trial_id}/tell"), json=body)
+        )
 
     def heartbeat(self, trial: Trial | int) -> Trial:
         trial_id = trial if isinstance(trial, int) else trial.id
@@ -127,7 +135,9 @@ class Study:
         """Give a running trial up; its theta will be asked again."""
         trial_id = trial if isinstance(trial, int) else trial.id
         body = {"reason": reason[:4096]}
-        return Trial.model_validate(self.client.request("POST", self._path(f"/trials/{trial_id}/fail"), json=body))
+        return Trial.model_validate(
+            self.client.request("POST", self._path(f"/trials/{trial_id}/fail"), json=body)
+        )
 
     def trials(self, state: str | None = None) -> list[Trial]:
         path = self._path("/trials") + (f"?state={state}" if state else "")
@@ -135,7 +145,9 @@ class Study:
 
     def trajectory(self, trial: Trial | int) -> Trajectory:
         trial_id = trial if isinstance(trial, int) else trial.id
-        return Trajectory.model_validate(self.client.request("GET", self._path(f"/trials/{trial_id}/trajectory")))
+        return Trajectory.model_validate(
+            self.client.request("GET", self._path(f"/trials/{trial_id}/trajectory"))
+        )
 
     def best(self) -> Trial | None:
         try:

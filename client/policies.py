@@ -67,9 +67,13 @@ class Policy:
         """When phi is made of plain ``s`` terms and the constant, the activation is affine in the raw
         observation: ``gain * theta_k . phi(s) = weights_k . s + bias_k``. Returns (weights (..., A, S),
         bias (..., A)) for a batch of thetas, or None for features with |.|, products or sin/cos."""
-        if any(f.kind not in (KIND_CONSTANT, KIND_TERM) or f.terms[0].function != "id" for f in self.features.features):
+        if any(
+            f.kind not in (KIND_CONSTANT, KIND_TERM) or (f.kind == KIND_TERM and f.terms[0].function != "id")
+            for f in self.features.features
+        ):
             return None
-        projection = np.zeros((self.n_features, self.observation_size))  # phi = projection @ (s / scale) + offset
+        # phi = projection @ (s / scale) + offset
+        projection = np.zeros((self.n_features, self.observation_size))
         offset = np.zeros(self.n_features)
         for k, f in enumerate(self.features.features):
             if f.kind == KIND_CONSTANT:

@@ -61,14 +61,20 @@ class PolicySpec(_Strict):
             if self.action_low is None or self.action_high is None:
                 raise ValueError("policy: linear_gaussian needs action_low and action_high")
             if len(self.action_low) != len(self.action_high) or not self.action_low:
-                raise ValueError("policy.action_low and policy.action_high must be non-empty and of equal length")
+                raise ValueError(
+                    "policy.action_low and policy.action_high must be non-empty and of equal length"
+                )
             if any(lo >= hi for lo, hi in zip(self.action_low, self.action_high, strict=True)):
                 raise ValueError("policy: every action_low must be below its action_high")
             if self.action_values is not None:
-                raise ValueError("policy.action_values is for the logistic family; use action_low/action_high")
+                raise ValueError(
+                    "policy.action_values is for the logistic family; use action_low/action_high"
+                )
         else:
             if not self.action_values:
-                raise ValueError("policy: logistic needs action_values, one [low, high] pair per action dimension")
+                raise ValueError(
+                    "policy: logistic needs action_values, one [low, high] pair per action dimension"
+                )
             if self.action_low is not None or self.action_high is not None:
                 raise ValueError("policy.action_low/action_high are for linear_gaussian; use action_values")
         try:
@@ -175,7 +181,11 @@ class StudySpec(_Strict):
     def _check(self) -> StudySpec:
         if self.algorithm == "mboa" and self.model is None:
             raise ValueError("model: an mboa study needs a model section (features, termination, horizon)")
-        if self.gp.kernel == "se" and isinstance(self.gp.length_scale, list) and len(self.gp.length_scale) != 1:
+        if (
+            self.gp.kernel == "se"
+            and isinstance(self.gp.length_scale, list)
+            and len(self.gp.length_scale) != 1
+        ):
             raise ValueError("gp.length_scale: the se kernel has one length scale")
         if (
             self.gp.kernel == "se_ard"
@@ -219,9 +229,13 @@ class Trajectory(_Strict):
     def _shapes(self) -> Trajectory:
         T = len(self.rewards)
         if len(self.states) != T + 1:
-            raise ValueError(f"trajectory.states has {len(self.states)} rows; with {T} rewards it needs {T + 1}")
+            raise ValueError(
+                f"trajectory.states has {len(self.states)} rows; with {T} rewards it needs {T + 1}"
+            )
         if len(self.actions) != T:
-            raise ValueError(f"trajectory.actions has {len(self.actions)} rows; with {T} rewards it needs {T}")
+            raise ValueError(
+                f"trajectory.actions has {len(self.actions)} rows; with {T} rewards it needs {T}"
+            )
         for field, rows in (("states", self.states), ("actions", self.actions)):
             widths = {len(row) for row in rows}
             if len(widths) > 1:
@@ -249,7 +263,9 @@ def check_trajectory_fits(spec: StudySpec, trajectory: Trajectory) -> None:
     """Raise ValueError when a trajectory's shapes do not match the study (S, A, horizon)."""
     S, A = spec.policy.observation_size, spec.policy.action_size
     if trajectory.states and len(trajectory.states[0]) != S:
-        raise ValueError(f"trajectory.states rows have {len(trajectory.states[0])} values; the study's states have {S}")
+        raise ValueError(
+            f"trajectory.states rows have {len(trajectory.states[0])} values; the study's states have {S}"
+        )
     if trajectory.actions and len(trajectory.actions[0]) != A:
         raise ValueError(
             f"trajectory.actions rows have {len(trajectory.actions[0])} values; the study's actions have {A}"

@@ -53,7 +53,10 @@ def run_episode(
         if terminated or truncated:
             break
     trajectory = Trajectory.from_arrays(
-        np.array(states), np.array(actions).reshape(len(actions), policy.action_size), np.array(rewards), terminated
+        np.array(states),
+        np.array(actions).reshape(len(actions), policy.action_size),
+        np.array(rewards),
+        terminated,
     )
     return float(np.sum(rewards)), trajectory
 

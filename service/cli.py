@@ -8,7 +8,13 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
+
+# The optimizer's matrices are small: a multithreaded BLAS only spins a second core for no gain (measured:
+# the same ask time with one thread, half the CPU). Set before numpy is imported; the environment wins.
+for _variable in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_variable, "1")
 
 
 def _serve_arguments(parser: argparse.ArgumentParser) -> None:

@@ -26,7 +26,15 @@ from client.schema import (
     Trajectory,
     Trial,
 )
-from service.studies import Conflict, InvalidRequest, Studies, StudyFinished, StudyNotFound, TrialNotFound, trial_view
+from service.studies import (
+    Conflict,
+    InvalidRequest,
+    Studies,
+    StudyFinished,
+    StudyNotFound,
+    TrialNotFound,
+    trial_view,
+)
 
 MAX_BODY_BYTES = 64 * 1024 * 1024
 
@@ -109,7 +117,10 @@ def create_app(studies: Studies, lease_check_seconds: float = 1.0) -> FastAPI:
     @app.exception_handler(RequestValidationError)
     async def unprocessable(request: Request, exc: RequestValidationError):
         # Field, reason and type only: echoing the input back could be large, or not JSON at all (NaN).
-        detail = [{"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")} for e in exc.errors()]
+        detail = [
+            {"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")}
+            for e in exc.errors()
+        ]
         return JSONResponse({"detail": detail, "code": "invalid"}, status_code=422)
 
     @app.exception_handler(InvalidRequest)
@@ -143,7 +154,9 @@ def create_app(studies: Studies, lease_check_seconds: float = 1.0) -> FastAPI:
         request = request or AskRequest()
         return trial_view(studies.ask(name, request.worker_id, request.lease_seconds))
 
-    @app.post("/v1/studies/{name}/trials", tags=["trials"], response_model=Trial, response_model_by_alias=True)
+    @app.post(
+        "/v1/studies/{name}/trials", tags=["trials"], response_model=Trial, response_model_by_alias=True
+    )
     def add_trial(request: AddTrialRequest, name: str = StudyName):
         """A running trial with a theta of your choosing (a known controller, say), told like any other."""
         return trial_view(studies.add_trial(name, request.theta, request.worker_id, request.lease_seconds))
@@ -176,7 +189,9 @@ def create_app(studies: Studies, lease_check_seconds: float = 1.0) -> FastAPI:
         response_model=Trial,
         response_model_by_alias=True,
     )
-    def fail(name: str = StudyName, trial_id: int = TrialId, request: FailRequest | None = Body(default=None)):
+    def fail(
+        name: str = StudyName, trial_id: int = TrialId, request: FailRequest | None = Body(default=None)
+    ):
         """The worker gives the trial up; it is abandoned and its theta is asked again."""
         return trial_view(studies.fail(name, trial_id, (request or FailRequest()).reason))
 

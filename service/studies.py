@@ -124,7 +124,9 @@ class Studies:
             trajectories = self.store.trajectories(spec.name)
             records = self.store.trials(spec.name)
             state.trials = {t.id: t for t in records}
-            complete = sorted((t for t in records if t.state == "complete"), key=lambda t: (t.completed_at, t.id))
+            complete = sorted(
+                (t for t in records if t.state == "complete"), key=lambda t: (t.completed_at, t.id)
+            )
             for t in complete:
                 stored_trajectory = trajectories.get(t.id)
                 episode = None
@@ -252,7 +254,9 @@ class Studies:
         state = self.get(name)
         theta = np.asarray(theta, dtype=float)
         if theta.shape != (state.spec.n_params,):
-            raise InvalidRequest(f"theta has {theta.size} values; study {name!r} has {state.spec.n_params} parameters")
+            raise InvalidRequest(
+                f"theta has {theta.size} values; study {name!r} has {state.spec.n_params} parameters"
+            )
         if not np.all(np.isfinite(theta)) or np.abs(theta).max() > 1.0:
             raise InvalidRequest("theta must be finite and inside the search box [-1, 1]^d")
         with state.lock:
@@ -390,7 +394,9 @@ class Studies:
     def trials(self, name: str, state_filter: str | None = None) -> list[TrialRecord]:
         state = self.get(name)
         with state.lock:
-            return [t for _, t in sorted(state.trials.items()) if state_filter is None or t.state == state_filter]
+            return [
+                t for _, t in sorted(state.trials.items()) if state_filter is None or t.state == state_filter
+            ]
 
     def trial(self, name: str, trial_id: int) -> TrialRecord:
         state = self.get(name)

@@ -17,11 +17,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--task", required=True, choices=sorted(tasks()), help="the benchmark task to run")
     parser.add_argument("--study", required=True, help="the study's name")
     parser.add_argument("--http", required=True, metavar="URL", help="the server, e.g. http://127.0.0.1:8080")
-    parser.add_argument("--episodes", type=int, default=None, help="stop after this many episodes of this worker")
+    parser.add_argument(
+        "--episodes", type=int, default=None, help="stop after this many episodes of this worker"
+    )
     parser.add_argument("--worker-id", default=None, help="default: hostname-pid")
     parser.add_argument("--seed", type=int, default=0, help="seed of this worker's episodes")
     parser.add_argument("--lease-seconds", type=float, default=60.0)
-    parser.add_argument("--create", action="store_true", help="create the study from the task's preset if missing")
+    parser.add_argument(
+        "--create", action="store_true", help="create the study from the task's preset if missing"
+    )
     parser.add_argument("--quiet", action="store_true", help="print nothing per episode")
 
 
@@ -39,7 +43,16 @@ def main(args: argparse.Namespace) -> int:
 
         def report(trial, ret, trajectory):
             if not args.quiet:
-                print(json.dumps({"worker": worker_id, "trial": trial.id, "return": ret, "length": len(trajectory.rewards)}))
+                print(
+                    json.dumps(
+                        {
+                            "worker": worker_id,
+                            "trial": trial.id,
+                            "return": ret,
+                            "length": len(trajectory.rewards),
+                        }
+                    )
+                )
 
         run_worker(
             study,

@@ -47,7 +47,16 @@ class RunningServer:
 def start_server(db_path: Path, log_path: Path) -> RunningServer:
     port = free_port()
     process = subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "serve", "--storage", f"sqlite:///{db_path}", "--http", f"127.0.0.1:{port}"],
+        [
+            sys.executable,
+            "-m",
+            "service.cli",
+            "serve",
+            "--storage",
+            f"sqlite:///{db_path}",
+            "--http",
+            f"127.0.0.1:{port}",
+        ],
         cwd=ROOT,
         stdout=subprocess.DEVNULL,
         stderr=open(log_path, "a"),

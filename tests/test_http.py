@@ -23,7 +23,9 @@ def small_spec(name: str = "pole", **overrides):
 
 
 def episode(spec, theta, seed: int = 0):
-    return run_episode(CartPoleEnv(), Policy(spec.policy), np.asarray(theta), np.random.default_rng(seed), 1000)
+    return run_episode(
+        CartPoleEnv(), Policy(spec.policy), np.asarray(theta), np.random.default_rng(seed), 1000
+    )
 
 
 def trajectory_rows(db_path, study: str) -> int:
@@ -137,7 +139,9 @@ def test_bad_input_is_422_and_changes_nothing(server):
     add = f"{server.url}/v1/studies/pole/trials"
     assert httpx.post(add, json={"theta": [0.1, 0.2, 0.3]}).status_code == 422, "a theta of the wrong length"
     assert httpx.post(add, json={"theta": [0.1, 0.2, 0.3, 2.0]}).status_code == 422, "a theta outside the box"
-    reply = httpx.post(add, content='{"theta": [0.1, NaN, 0.3, 0.2]}', headers={"content-type": "application/json"})
+    reply = httpx.post(
+        add, content='{"theta": [0.1, NaN, 0.3, 0.2]}', headers={"content-type": "application/json"}
+    )
     assert reply.status_code == 422, "a NaN theta"
     bad_spec = small_spec().model_dump(mode="json")
     bad_spec["name"] = "other"
@@ -168,7 +172,9 @@ def test_a_body_over_the_size_limit_is_413(server):
         client.create_study(small_spec())
     body = b'{"return": 1.0, "pad": "' + b"x" * (65 * 1024 * 1024) + b'"}'
     reply = httpx.post(
-        f"{server.url}/v1/studies/pole/trials/0/tell", content=body, headers={"content-type": "application/json"}
+        f"{server.url}/v1/studies/pole/trials/0/tell",
+        content=body,
+        headers={"content-type": "application/json"},
     )
     assert reply.status_code == 413
 
@@ -267,6 +273,11 @@ def test_a_study_stops_at_max_trials(server):
 
 def test_openapi_and_docs_are_served(server):
     schema = httpx.get(f"{server.url}/openapi.json").json()
-    for path in ["/v1/studies", "/v1/studies/{name}/ask", "/v1/studies/{name}/trials/{trial_id}/tell", "/healthz"]:
+    for path in [
+        "/v1/studies",
+        "/v1/studies/{name}/ask",
+        "/v1/studies/{name}/trials/{trial_id}/tell",
+        "/healthz",
+    ]:
         assert path in schema["paths"], f"{path} missing from the OpenAPI document"
     assert httpx.get(f"{server.url}/docs").status_code == 200

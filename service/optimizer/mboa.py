@@ -136,7 +136,9 @@ class Optimizer:
         self._running[key] = self.policy.check_theta(theta).copy()
         self._next_key = max(self._next_key, key + 1)
 
-    def observe(self, theta: np.ndarray, value: float, trajectory: Trajectory | EpisodeData | None = None) -> None:
+    def observe(
+        self, theta: np.ndarray, value: float, trajectory: Trajectory | EpisodeData | None = None
+    ) -> None:
         """Add a completed trial that was not running here (e.g. restored from a store)."""
         if not np.isfinite(value):
             raise ValueError(f"the return must be finite, got {value}")
@@ -173,9 +175,15 @@ class Optimizer:
         if self._requeued:
             old_key, theta = self._requeued.pop(0)
             info = AskInfo(source="requeued", requeued_from=old_key)
-        elif self.n_complete + len(self._running) < self.spec.initial_design.n_random or not self._observations:
+        elif (
+            self.n_complete + len(self._running) < self.spec.initial_design.n_random or not self._observations
+        ):
             theta = rng.uniform(-1.0, 1.0, self.d)
-            source = "initial" if self.n_complete + len(self._running) < self.spec.initial_design.n_random else "random"
+            source = (
+                "initial"
+                if self.n_complete + len(self._running) < self.spec.initial_design.n_random
+                else "random"
+            )
             info = AskInfo(source=source)
         else:
             theta, info = self._acquire(rng)
@@ -200,7 +208,9 @@ class Optimizer:
         fit = self._fit_gp(X, y / scale, None if prior_mean is None else m_observed, scale, rng)
         timings["gp_fit"] = time.perf_counter() - started
         beta = fit.beta
-        posterior = GPPosterior(X, y / scale, None if prior_mean is None else m_observed, fit.hyperparameters, beta)
+        posterior = GPPosterior(
+            X, y / scale, None if prior_mean is None else m_observed, fit.hyperparameters, beta
+        )
         if len(running):
             # Step 6, kriging believer: a running theta is believed to return the posterior mean there.
             believed, _ = posterior.predict(running, None if prior_mean is None else m_running)
@@ -212,7 +222,9 @@ class Optimizer:
                 beta,
             )
         best = float(np.max(y)) / scale
-        acquisition = log_expected_improvement if self.spec.acquisition.kind == "log_ei" else expected_improvement
+        acquisition = (
+            log_expected_improvement if self.spec.acquisition.kind == "log_ei" else expected_improvement
+        )
 
         def negative_acquisition(points: np.ndarray) -> np.ndarray:
             mean, var = posterior.predict(points, None if prior_mean is None else prior_mean(points))
@@ -227,7 +239,9 @@ class Optimizer:
             self.spec.acquisition.budget,
             locally_biased=self.spec.acquisition.locally_biased,
         )
-        timings["acquisition"] = time.perf_counter() - started - (timings["model_rollouts"] - rollout_seconds_before)
+        timings["acquisition"] = (
+            time.perf_counter() - started - (timings["model_rollouts"] - rollout_seconds_before)
+        )
         theta, value = self._best_not_running(result.points, result.values, running, rng)
         m_theta = None if prior_mean is None else prior_mean(theta[None])
         mean, var = posterior.predict(theta[None], m_theta)
@@ -268,7 +282,9 @@ class Optimizer:
             ridge=model_spec.ridge,
         )
         initial_states = np.array([o.episode.states[0] for o in self._observations if o.episode is not None])
-        draws = draw_common_random_numbers(rng, initial_states, self.policy, model_spec.rollouts, model_spec.horizon)
+        draws = draw_common_random_numbers(
+            rng, initial_states, self.policy, model_spec.rollouts, model_spec.horizon
+        )
         timings["model_fit"] = time.perf_counter() - started
 
         def prior_mean(thetas: np.ndarray) -> np.ndarray:

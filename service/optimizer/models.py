@@ -47,7 +47,9 @@ class LinearModel:
 
     def __post_init__(self) -> None:
         # The weighted sums of eq. 18 compiled once (see LinearCombination): the rollouts' hot path.
-        object.__setattr__(self, "_change", LinearCombination(self.transition_features, self.transition_weights.T))
+        object.__setattr__(
+            self, "_change", LinearCombination(self.transition_features, self.transition_weights.T)
+        )
         object.__setattr__(self, "_reward", LinearCombination(self.reward_features, self.reward_weights))
 
     def next_state(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:

@@ -15,4 +15,12 @@ def open_store(url: str = DEFAULT_STORAGE) -> Store:
     raise ValueError(f"unknown storage URL {url!r}: expected sqlite:///path/to/mboa.db")
 
 
-__all__ = ["DEFAULT_STORAGE", "Store", "StoredStudy", "StoredTrajectory", "StudyExists", "TrialRecord", "open_store"]
+__all__ = [
+    "DEFAULT_STORAGE",
+    "Store",
+    "StoredStudy",
+    "StoredTrajectory",
+    "StudyExists",
+    "TrialRecord",
+    "open_store",
+]

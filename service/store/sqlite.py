@@ -101,7 +101,9 @@ class SQLiteStore(Store):
 
     def studies(self) -> list[StoredStudy]:
         with self._lock:
-            rows = self._db.execute("SELECT name, spec_json, created_at FROM studies ORDER BY created_at").fetchall()
+            rows = self._db.execute(
+                "SELECT name, spec_json, created_at FROM studies ORDER BY created_at"
+            ).fetchall()
         return [StoredStudy(*row) for row in rows]
 
     @staticmethod
@@ -126,7 +128,12 @@ class SQLiteStore(Store):
         )
 
     def insert_trial(self, trial: TrialRecord, requeued_parent: TrialRecord | None = None) -> None:
-        statements = [(f"INSERT INTO trials ({_TRIAL_COLUMNS}) VALUES ({', '.join('?' * 16)})", self._trial_params(trial))]
+        statements = [
+            (
+                f"INSERT INTO trials ({_TRIAL_COLUMNS}) VALUES ({', '.join('?' * 16)})",
+                self._trial_params(trial),
+            )
+        ]
         if requeued_parent is not None:
             statements.append(self._update_statement(requeued_parent))
         self._write(statements)

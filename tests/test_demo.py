@@ -1,0 +1,48 @@
+"""The demo command: in-process JSON output, and the whole system (server + two worker processes)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+from tests.conftest import ROOT
+
+
+def mboa(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "service.cli", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def test_demo_json_prints_one_object_with_a_value_per_episode():
+    result = mboa("demo", "--task", "cartpole", "--episodes", "3", "--seed", "1", "--workers", "0", "--json")
+    assert result.returncode == 0, result.stderr
+    data = json.loads(result.stdout)
+    assert set(data) == {"returns", "lengths", "best", "beta", "ask_seconds"}
+    assert all(len(data[k]) == 3 for k in ("returns", "lengths", "beta", "ask_seconds"))
+    assert data["best"] == max(data["returns"])
+    again = json.loads(mboa("demo", "--episodes", "3", "--seed", "1", "--workers", "0", "--json").stdout)
+    assert again["returns"] == data["returns"], "the in-process demo should be deterministic for a seed"
+
+
+def test_demo_with_two_worker_processes_over_http_runs_every_episode():
+    result = mboa("demo", "--task", "cartpole", "--episodes", "5", "--seed", "0", "--workers", "2")
+    assert result.returncode == 0, result.stdout + result.stderr
+    lines = result.stdout.strip().splitlines()
+    episode_lines = [line for line in lines if line.split() and line.split()[0].isdigit()]
+    assert len(episode_lines) == 5, result.stdout
+    assert lines[-1].startswith("summary: 5 episodes"), result.stdout
+    trials = sorted(int(line.split()[1]) for line in episode_lines)
+    assert trials == list(range(5)), f"each trial should be reported once: {trials}"
+
+
+def test_demo_json_over_http():
+    result = mboa("demo", "--episodes", "3", "--seed", "2", "--workers", "2", "--json")
+    assert result.returncode == 0, result.stderr
+    data = json.loads(result.stdout)
+    assert len(data["returns"]) == 3 and data["best"] == max(data["returns"])
