@@ -42,13 +42,13 @@ class PolicySpec(_Strict):
 
     family: Literal["linear_gaussian", "logistic"]
     observation_size: int = Field(ge=1, le=1024)
-    observation_scale: list[PositiveFloat] | None = None
-    features: list[str] = Field(min_length=1, max_length=256)
+    observation_scale: tuple[PositiveFloat, ...] | None = None
+    features: tuple[str, ...] = Field(min_length=1, max_length=256)
     gain: PositiveFloat = 1.0
-    action_low: list[FiniteFloat] | None = None
-    action_high: list[FiniteFloat] | None = None
+    action_low: tuple[FiniteFloat, ...] | None = None
+    action_high: tuple[FiniteFloat, ...] | None = None
     noise_std: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
-    action_values: list[tuple[FiniteFloat, FiniteFloat]] | None = None
+    action_values: tuple[tuple[FiniteFloat, FiniteFloat], ...] | None = None
 
     @model_validator(mode="after")
     def _check(self) -> PolicySpec:
@@ -118,9 +118,9 @@ class ModelSpec(_Strict):
     r = w_r . g(s, a, s'), fitted on the steps that did not end the episode (their reward is the rule's).
     """
 
-    transition_features: list[str] = Field(min_length=1, max_length=256)
-    reward_features: list[str] = Field(min_length=1, max_length=256)
-    termination: list[TerminationRule] = Field(default_factory=list, max_length=64)
+    transition_features: tuple[str, ...] = Field(min_length=1, max_length=256)
+    reward_features: tuple[str, ...] = Field(min_length=1, max_length=256)
+    termination: tuple[TerminationRule, ...] = Field(default=(), max_length=64)
     horizon: int = Field(ge=1, le=100_000)
     horizon_reward: FiniteFloat = 0.0
     rollouts: int = Field(default=10, ge=1, le=10_000)
@@ -138,7 +138,7 @@ class GPSpec(_Strict):
     fit: Literal["marginal_likelihood", "fixed"] = "marginal_likelihood"
     restarts: int = Field(default=5, ge=1, le=100)
     signal_variance: PositiveFloat | None = None
-    length_scale: PositiveFloat | list[PositiveFloat] | None = None
+    length_scale: PositiveFloat | tuple[PositiveFloat, ...] | None = None
     noise_variance: PositiveFloat | None = None
 
     @model_validator(mode="after")
@@ -183,13 +183,13 @@ class StudySpec(_Strict):
             raise ValueError("model: an mboa study needs a model section (features, termination, horizon)")
         if (
             self.gp.kernel == "se"
-            and isinstance(self.gp.length_scale, list)
+            and isinstance(self.gp.length_scale, tuple)
             and len(self.gp.length_scale) != 1
         ):
             raise ValueError("gp.length_scale: the se kernel has one length scale")
         if (
             self.gp.kernel == "se_ard"
-            and isinstance(self.gp.length_scale, list)
+            and isinstance(self.gp.length_scale, tuple)
             and len(self.gp.length_scale) != self.policy.n_params
         ):
             raise ValueError(
@@ -228,6 +228,8 @@ class Trajectory(_Strict):
     @model_validator(mode="after")
     def _shapes(self) -> Trajectory:
         T = len(self.rewards)
+        if T == 0:
+            raise ValueError("trajectory: an episode has at least one step (one action and one reward)")
         if len(self.states) != T + 1:
             raise ValueError(
                 f"trajectory.states has {len(self.states)} rows; with {T} rewards it needs {T + 1}"

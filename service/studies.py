@@ -141,7 +141,7 @@ class Studies:
             for t in records:
                 if t.state == "running":
                     state.optimizer.add_running(t.id, t.theta)
-                elif t.state == "failed" and not t.requeued:
+                elif t.state in ("failed", "abandoned") and not t.requeued:
                     state.optimizer.add_running(t.id, t.theta)
                     state.optimizer.abandon(t.id, requeue=True)
             self._studies[spec.name] = state
@@ -283,6 +283,8 @@ class Studies:
     ) -> tuple[TrialRecord, bool]:
         """Complete a trial; returns (trial, replayed). A retry with the same content is a replay."""
         state = self.get(name)
+        if not np.isfinite(value):
+            raise InvalidRequest(f"return: must be a finite number, got {value}")
         with state.lock:
             trial = self._trial(state, trial_id)
             digest = content_hash(value, trajectory)

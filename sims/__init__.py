@@ -1,9 +1,23 @@
-"""The paper's benchmark tasks as vectorized numpy simulators, each with a Gymnasium Env and a study preset."""
+"""The paper's benchmark tasks as vectorized numpy simulators, each with a Gymnasium Env and a study preset.
+
+Each task module defines ``<Task>Batch`` (the one simulator, a batch of episodes), ``<Task>Env`` (the same
+simulator with the Gymnasium ``Env`` API, a batch of one) and ``preset(name, algorithm, seed, **overrides)``
+(its StudySpec: policy family and linear model features).
+"""
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass
 from typing import Any
+
+# task name -> (module, Env class name)
+TASKS = {
+    "cartpole": ("sims.cartpole", "CartPoleEnv"),
+    "mountain_car": ("sims.mountain_car", "MountainCarEnv"),
+    "arm": ("sims.arm", "ArmEnv"),
+    "acrobot": ("sims.acrobot", "AcrobotEnv"),
+}
 
 
 @dataclass(frozen=True)
@@ -15,14 +29,13 @@ class Task:
     preset: Any
 
 
-def tasks() -> dict[str, Task]:
-    from sims import cartpole
-
-    return {"cartpole": Task("cartpole", cartpole.CartPoleEnv, cartpole.preset)}
+def tasks() -> list[str]:
+    return sorted(TASKS)
 
 
 def get_task(name: str) -> Task:
-    known = tasks()
-    if name not in known:
-        raise ValueError(f"unknown task {name!r}; known tasks: {', '.join(sorted(known))}")
-    return known[name]
+    if name not in TASKS:
+        raise ValueError(f"unknown task {name!r}; known tasks: {', '.join(tasks())}")
+    module_name, env_name = TASKS[name]
+    module = importlib.import_module(module_name)
+    return Task(name, getattr(module, env_name), module.preset)

@@ -14,7 +14,7 @@ from sims import get_task, tasks
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--task", required=True, choices=sorted(tasks()), help="the benchmark task to run")
+    parser.add_argument("--task", required=True, choices=tasks(), help="the benchmark task to run")
     parser.add_argument("--study", required=True, help="the study's name")
     parser.add_argument("--http", required=True, metavar="URL", help="the server, e.g. http://127.0.0.1:8080")
     parser.add_argument(
