@@ -96,10 +96,15 @@ class PolicySpec(_Strict):
 
 
 class TerminationRule(_Strict):
-    """An episode ends on the step whose reached state has ``feature > above`` or ``feature < below``;
-    the reward of that step is ``reward`` (in place of the reward model's prediction)."""
+    """An episode ends on the step whose reached state has ``value > above`` or ``value < below``; the reward
+    of that step is ``reward`` (in place of the reward model's prediction).
 
-    feature: str
+    The value is one feature (``feature: "|s[2]|"``) or a weighted sum of features (``feature: ["s[0]",
+    "s[0]*s[2]"], weights: [-1, -1]``), e.g. the acrobot's foot height in Gymnasium's cos/sin observation.
+    """
+
+    feature: str | tuple[str, ...]
+    weights: tuple[FiniteFloat, ...] | None = None
     above: FiniteFloat | None = None
     below: FiniteFloat | None = None
     reward: FiniteFloat = 0.0
@@ -108,7 +113,22 @@ class TerminationRule(_Strict):
     def _one_bound(self) -> TerminationRule:
         if (self.above is None) == (self.below is None):
             raise ValueError(f"termination rule {self.feature!r}: give exactly one of 'above' and 'below'")
+        if isinstance(self.feature, tuple):
+            if not self.feature or self.weights is None or len(self.weights) != len(self.feature):
+                raise ValueError(
+                    f"termination rule {list(self.feature)!r}: a list of features needs one weight per feature"
+                )
+        elif self.weights is not None and len(self.weights) != 1:
+            raise ValueError(f"termination rule {self.feature!r}: one feature takes at most one weight")
         return self
+
+    @property
+    def features(self) -> tuple[str, ...]:
+        return self.feature if isinstance(self.feature, tuple) else (self.feature,)
+
+    @property
+    def feature_weights(self) -> tuple[float, ...]:
+        return self.weights if self.weights is not None else (1.0,) * len(self.features)
 
 
 class ModelSpec(_Strict):
@@ -200,7 +220,7 @@ class StudySpec(_Strict):
             for field, texts, sources in (
                 ("transition_features", self.model.transition_features, TRANSITION_SOURCES),
                 ("reward_features", self.model.reward_features, REWARD_SOURCES),
-                ("termination", [r.feature for r in self.model.termination], TERMINATION_SOURCES),
+                ("termination", [f for r in self.model.termination for f in r.features], TERMINATION_SOURCES),
             ):
                 try:
                     validate_features(texts, state_size, action_size, sources)
@@ -285,7 +305,7 @@ def compile_model_features(spec: StudySpec) -> tuple[FeatureSet, FeatureSet, Fea
     return (
         FeatureSet(spec.model.transition_features, S, A, TRANSITION_SOURCES),
         FeatureSet(spec.model.reward_features, S, A, REWARD_SOURCES),
-        FeatureSet([r.feature for r in spec.model.termination], S, A, TERMINATION_SOURCES),
+        FeatureSet([f for r in spec.model.termination for f in r.features], S, A, TERMINATION_SOURCES),
     )
 
 

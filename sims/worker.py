@@ -1,4 +1,11 @@
-"""The rollout-worker command: run one of the benchmark tasks against a study on a server."""
+"""The rollout-worker command: run a benchmark task, or any Gymnasium environment, against a study.
+
+    mboa worker --task cartpole --study NAME --http URL [--episodes N] [--create]
+    mboa worker --gym CartPole-v1 --spec docs/specs/cartpole-v1.json --study NAME --http URL [--episodes N]
+
+With ``--gym`` the study is created from ``--spec`` (its name replaced by ``--study``) when it does not
+exist yet; when it does, the server's spec is used and a given ``--spec`` must be the same.
+"""
 
 from __future__ import annotations
 
@@ -7,14 +14,19 @@ import json
 import os
 import socket
 import sys
+from pathlib import Path
 
 from client.http import Client, ServiceError
+from client.schema import StudySpec
 from client.worker import run_worker
 from sims import get_task, tasks
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--task", required=True, choices=tasks(), help="the benchmark task to run")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--task", choices=tasks(), help="one of the paper's benchmark tasks")
+    source.add_argument("--gym", metavar="ENV_ID", help="a Gymnasium environment id, e.g. CartPole-v1")
+    parser.add_argument("--spec", metavar="SPEC.json", help="the StudySpec for --gym (JSON file)")
     parser.add_argument("--study", required=True, help="the study's name")
     parser.add_argument("--http", required=True, metavar="URL", help="the server, e.g. http://127.0.0.1:8080")
     parser.add_argument(
@@ -23,40 +35,54 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--worker-id", default=None, help="default: hostname-pid")
     parser.add_argument("--seed", type=int, default=0, help="seed of this worker's episodes")
     parser.add_argument("--lease-seconds", type=float, default=60.0)
-    parser.add_argument(
-        "--create", action="store_true", help="create the study from the task's preset if missing"
-    )
+    parser.add_argument("--create", action="store_true", help="with --task: create the study from the preset")
     parser.add_argument("--quiet", action="store_true", help="print nothing per episode")
 
 
+def _spec_from_file(path: str, name: str) -> StudySpec:
+    data = json.loads(Path(path).read_text())
+    return StudySpec.model_validate({**data, "name": name})
+
+
 def main(args: argparse.Namespace) -> int:
-    task = get_task(args.task)
     worker_id = args.worker_id or f"{socket.gethostname()}-{os.getpid()}"
+    if args.gym and not args.spec:
+        print("mboa worker: --gym needs --spec SPEC.json (the study's policy and model)", file=sys.stderr)
+        return 2
     with Client(args.http) as client:
         try:
-            study = client.get_study(args.study)
-        except ServiceError as error:
-            if error.status != 404 or not args.create:
-                print(f"mboa worker: {error}", file=sys.stderr)
-                return 2
-            study = client.create_study(task.preset(name=args.study))
+            if args.gym:
+                study = client.create_study(_spec_from_file(args.spec, args.study))
+            else:
+                try:
+                    study = client.get_study(args.study)
+                except ServiceError as error:
+                    if error.status != 404 or not args.create:
+                        raise
+                    study = client.create_study(get_task(args.task).preset(name=args.study))
+        except (ServiceError, ValueError, OSError) as error:
+            print(f"mboa worker: {error}", file=sys.stderr)
+            return 2
+        if args.gym:
+            from client.gym import make_gym_env
+
+            env = make_gym_env(args.gym, study.spec)
+        else:
+            env = get_task(args.task).make_env()
 
         def report(trial, ret, trajectory):
             if not args.quiet:
-                print(
-                    json.dumps(
-                        {
-                            "worker": worker_id,
-                            "trial": trial.id,
-                            "return": ret,
-                            "length": len(trajectory.rewards),
-                        }
-                    )
-                )
+                line = {
+                    "worker": worker_id,
+                    "trial": trial.id,
+                    "return": ret,
+                    "length": len(trajectory.rewards),
+                }
+                print(json.dumps(line), flush=True)
 
         run_worker(
             study,
-            task.make_env(),
+            env,
             episodes=args.episodes,
             worker_id=worker_id,
             seed=args.seed,

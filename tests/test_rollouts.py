@@ -49,7 +49,9 @@ def _policy_1d(gain: float, noise_std: float = 0.0) -> Policy:
 
 
 def _termination(rules: list[TerminationRule], state_size: int = 1, action_size: int = 1) -> Termination:
-    features = FeatureSet([r.feature for r in rules], state_size, action_size, TERMINATION_SOURCES)
+    features = FeatureSet(
+        [f for r in rules for f in r.features], state_size, action_size, TERMINATION_SOURCES
+    )
     return Termination.from_rules(features, rules)
 
 
@@ -364,3 +366,29 @@ def test_draw_common_random_numbers_resamples_the_observed_initial_states() -> N
     assert draws.policy_noise.shape == (7, 400, 1), f"policy noise shape {draws.policy_noise.shape}"
     rows = {tuple(row) for row in draws.initial_states}
     assert rows == {tuple(row) for row in POOL2}, f"initial states are not (all of) the pool's states: {rows}"
+
+
+def test_a_rule_on_a_weighted_sum_of_features_ends_the_episode_where_the_sum_crosses() -> None:
+    """Two states drift by +1 and +2 per step from 0, so after t steps s = (t, 2t) and the rule's value
+    2*s[0] - s[1] + 0.1*s[0]*s[1] = 0.2 t^2 first exceeds 4 at t = 5. Reward 1 on steps 1-4, 7 on step 5."""
+    model = _model(["1"], [[1.0], [2.0]], ["1"], [1.0], state_size=2)
+    rule = TerminationRule(
+        feature=["s[0]", "s[1]", "s[0]*s[1]"], weights=[2.0, -1.0, 0.1], above=4.0, reward=7.0
+    )
+    termination = _termination([rule], state_size=2)
+    policy = Policy(
+        PolicySpec(
+            family="linear_gaussian",
+            observation_size=2,
+            features=["s[0]"],
+            action_low=[-1.0],
+            action_high=[1.0],
+        )
+    )
+    draws = _draws(policy, [[0.0, 0.0]], 1, 20, 0)
+    assert model_mean(np.zeros((1, 1)), model, policy, termination, draws)[0] == pytest.approx(11.0)
+
+
+def test_a_rule_with_a_list_of_features_needs_one_weight_each() -> None:
+    with pytest.raises(ValueError, match="one weight per feature"):
+        TerminationRule(feature=["s[0]", "s[1]"], weights=[1.0], above=1.0)

@@ -51,22 +51,36 @@ def draw_common_random_numbers(
 
 @dataclass(frozen=True)
 class Termination:
-    """Termination rules: the episode ends when feature > above or feature < below; that step's reward."""
+    """Termination rules: the episode ends when a rule's value > above or < below; that step's reward.
+
+    A rule's value is a weighted sum of features: ``features(s') @ weights`` with one column per rule.
+    """
 
     features: FeatureSet
+    weights: np.ndarray  # (n_features, R)
     above: np.ndarray  # (R,), +inf where the rule has no upper threshold
     below: np.ndarray  # (R,), -inf where the rule has no lower threshold
     rewards: np.ndarray  # (R,)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "_values", LinearCombination(self.features, np.eye(len(self.features))))
+        object.__setattr__(self, "_values", LinearCombination(self.features, self.weights))
         object.__setattr__(self, "_any_below", bool(np.isfinite(self.below).any()))
 
     @classmethod
     def from_rules(cls, features: FeatureSet, rules) -> Termination:
+        """``features`` holds every rule's features, rule after rule, as ``compile_model_features`` builds it."""
+        rules = list(rules)
+        weights = np.zeros((len(features), len(rules)))
+        row = 0
+        for column, rule in enumerate(rules):
+            for weight in rule.feature_weights:
+                weights[row, column] = weight
+                row += 1
+        if row != len(features):
+            raise ValueError(f"the rules have {row} features, the feature set {len(features)}")
         above = np.array([np.inf if r.above is None else r.above for r in rules], dtype=float)
         below = np.array([-np.inf if r.below is None else r.below for r in rules], dtype=float)
-        return cls(features, above, below, np.array([r.reward for r in rules], dtype=float))
+        return cls(features, weights, above, below, np.array([r.reward for r in rules], dtype=float))
 
     def check(self, next_states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(ended, reward of the first rule that fired) for a batch of reached states."""
