@@ -199,7 +199,9 @@ def initial_states(rng: np.random.Generator, batch: int) -> np.ndarray:
         raise TypeError(
             f"rng must be a numpy.random.Generator (np.random.default_rng(seed)); got {type(rng)}"
         )
-    q = np.asarray(START_JOINT_ANGLES) + rng.uniform(-START_HALF_WIDTH, START_HALF_WIDTH, (batch, ACTION_SIZE))
+    q = np.asarray(START_JOINT_ANGLES) + rng.uniform(
+        -START_HALF_WIDTH, START_HALF_WIDTH, (batch, ACTION_SIZE)
+    )
     return states_from_joint_angles(q)
 
 
@@ -408,7 +410,9 @@ class ArmEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         options = {} if options is None else options
         unknown = set(options) - {"joint_angles"}
         if unknown:
-            raise ValueError(f"ArmEnv.reset understands only the option 'joint_angles'; got {sorted(unknown)}")
+            raise ValueError(
+                f"ArmEnv.reset understands only the option 'joint_angles'; got {sorted(unknown)}"
+            )
         if "joint_angles" in options:
             q = np.asarray(options["joint_angles"], dtype=np.float64)
             if q.shape != (ACTION_SIZE,):

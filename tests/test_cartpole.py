@@ -337,3 +337,18 @@ def test_a_policy_inside_the_unit_box_with_unit_noise_lasts_1000_steps(seed):
     assert truncated.all() and not terminated.any(), (
         f"theta = {theta} with noise std 1 N let some of 10 episodes fail (seed {seed})"
     )
+
+
+def test_the_presets_lqr_thetas_lie_in_the_box_and_balance_with_the_presets_noise():
+    """The preset's parameterization (gain 20 N, scale [2.4, 2.0, 0.2095, 1.0]) puts both LQR controllers of
+    docs/tasks.md inside [-1, 1]^4, and the preset's policy with them lasts the whole horizon."""
+    from client.policies import Policy
+    from client.worker import run_episode
+    from sims.cartpole import preset
+
+    spec = preset()
+    policy, env, rng = Policy(spec.policy), CartPoleEnv(), np.random.default_rng(3)
+    for theta in ([0.420, 0.797, 0.777, 0.835], [0.046, 0.123, 0.285, 0.342]):
+        assert np.all(np.abs(theta) <= 1.0)
+        lengths = [len(run_episode(env, policy, np.array(theta), rng, HORIZON)[1].rewards) for _ in range(5)]
+        assert lengths == [HORIZON] * 5, f"theta {theta} fell: {lengths}"
