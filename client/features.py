@@ -302,9 +302,10 @@ class LinearCombination:
             out = np.broadcast_to(self._constant, shape + self._constant.shape).copy()
             return out[..., 0] if self._vector else out
         if self._with_ones:
-            if self._ones is None or self._ones.shape[:-1] != parts[0].shape[:-1]:
-                self._ones = np.ones(parts[0].shape[:-1] + (1,))
-            u = np.concatenate(parts + [self._ones], axis=-1)
+            ones = self._ones  # read once: another thread may replace the cached column meanwhile
+            if ones is None or ones.shape[:-1] != parts[0].shape[:-1]:
+                ones = self._ones = np.ones(parts[0].shape[:-1] + (1,))
+            u = np.concatenate(parts + [ones], axis=-1)
             raw = u[..., :-1]
         else:
             u = raw = parts[0] if len(parts) == 1 else np.concatenate(parts, axis=-1)

@@ -23,6 +23,11 @@ def _serve_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--storage", default=DEFAULT_STORAGE, help=f"store URL (default {DEFAULT_STORAGE})")
     parser.add_argument("--http", default="127.0.0.1:8080", metavar="HOST:PORT", help="where to serve HTTP")
     parser.add_argument("--log-level", default="info")
+    parser.add_argument(
+        "--no-prefetch",
+        action="store_true",
+        help="do not compute the next suggestion in the background after a tell",
+    )
 
 
 def serve(args: argparse.Namespace) -> int:
@@ -36,7 +41,7 @@ def serve(args: argparse.Namespace) -> int:
     if not host or not port.isdigit():
         print(f"mboa serve: --http must be HOST:PORT, got {args.http!r}", file=sys.stderr)
         return 2
-    studies = Studies(open_store(args.storage))
+    studies = Studies(open_store(args.storage), prefetch=not args.no_prefetch)
     uvicorn.run(create_app(studies), host=host, port=int(port), log_level=args.log_level)
     return 0
 

@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -21,6 +23,8 @@ from client.schema import StudySpec, StudySummary, StudyView, Trajectory, Trial,
 from service.optimizer import Optimizer
 from service.optimizer.models import EpisodeData
 from service.store import Store, StoredTrajectory, StudyExists, TrialRecord
+
+log = logging.getLogger("mboa.studies")
 
 
 class StudyNotFound(LookupError):
@@ -50,6 +54,9 @@ class StudyState:
     optimizer: Optimizer
     trials: dict[int, TrialRecord] = field(default_factory=dict)
     lock: threading.RLock = field(default_factory=threading.RLock)
+    # Bumped by every change the optimizer sees; a suggestion computed ahead is valid for one version.
+    version: int = 0
+    prefetch: tuple[int, int, Future, Optimizer] | None = None  # (version, trial id, future, snapshot)
 
     def count(self, state: str) -> int:
         return sum(1 for t in self.trials.values() if t.state == state)
@@ -107,9 +114,14 @@ class Studies:
         Seconds since the epoch; replaceable in tests.
     """
 
-    def __init__(self, store: Store, clock: Callable[[], float] = time.time):
+    def __init__(self, store: Store, clock: Callable[[], float] = time.time, prefetch: bool = True):
         self.store = store
         self.clock = clock
+        # After a tell, the next suggestion is computed in the background, so that the next ask (a robot
+        # resetting, a worker starting its next episode) finds it ready. One thread: asks are CPU-bound.
+        self._prefetcher = (
+            ThreadPoolExecutor(max_workers=1, thread_name_prefix="mboa-prefetch") if prefetch else None
+        )
         self._studies: dict[str, StudyState] = {}
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -206,10 +218,15 @@ class Studies:
             self._expire(state, self.clock())
             self._check_budget(state)
             trial_id = max(state.trials, default=-1) + 1
-            suggestion = state.optimizer.ask(trial_id)
+            suggestion = self._prefetched(state, trial_id)
+            prefetched = suggestion is not None
+            if not prefetched:
+                suggestion = state.optimizer.ask(trial_id)
+            state.version += 1
             now = self.clock()
             info = {
                 "source": suggestion.info.source,
+                "prefetched": prefetched,
                 "beta": suggestion.info.beta,
                 "beta_clipped": suggestion.info.beta_clipped,
                 "seconds": suggestion.info.seconds,
@@ -238,6 +255,7 @@ class Studies:
             try:
                 self.store.insert_trial(trial, parent)
             except BaseException:
+                state.version += 1
                 state.optimizer.abandon(trial_id, requeue=False)
                 if parent is not None:
                     parent.requeued = False
@@ -275,6 +293,7 @@ class Studies:
             )
             self.store.insert_trial(trial)
             state.optimizer.add_running(trial_id, theta)
+            state.version += 1
             state.trials[trial_id] = trial
             return trial
 
@@ -322,6 +341,8 @@ class Studies:
                 state.optimizer.observe(completed.theta, completed.value, episode)
             else:
                 state.optimizer.tell(trial_id, completed.value, episode)
+            state.version += 1
+            self._start_prefetch(state)
             return completed, False
 
     def heartbeat(self, name: str, trial_id: int, lease_seconds: float | None = None) -> TrialRecord:
@@ -373,6 +394,37 @@ class Studies:
         trial.state, trial.lease_deadline, trial.info_json = new_state, None, json.dumps(info)
         self.store.update_trial(trial)
         state.optimizer.abandon(trial.id, requeue=True)
+        state.version += 1
+
+    # -- suggestions computed ahead ------------------------------------------------------------------------
+    def _start_prefetch(self, state: StudyState) -> None:
+        """Compute the next ask's suggestion in the background, on a snapshot of the optimizer."""
+        if self._prefetcher is None or state.finished():
+            state.prefetch = None
+            return
+        trial_id = max(state.trials, default=-1) + 1
+        snapshot = state.optimizer.snapshot()
+        future = self._prefetcher.submit(snapshot.ask, trial_id)
+        state.prefetch = (state.version, trial_id, future, snapshot)
+
+    def _prefetched(self, state: StudyState, trial_id: int):
+        """The suggestion computed ahead for exactly this state and trial id, or None."""
+        prefetch, state.prefetch = state.prefetch, None
+        if prefetch is None:
+            return None
+        version, prefetched_id, future, snapshot = prefetch
+        if version != state.version or prefetched_id != trial_id:
+            future.cancel()
+            return None
+        try:
+            suggestion = future.result()
+        except Exception:  # the ask itself will raise it again, with a traceback where it belongs
+            log.exception("a prefetched ask failed")
+            return None
+        if suggestion.info.source != "acquisition":
+            return None
+        state.optimizer.adopt(suggestion, snapshot)
+        return suggestion
 
     def _expire(self, state: StudyState, now: float) -> list[TrialRecord]:
         expired = [
@@ -427,6 +479,8 @@ class Studies:
         self._watcher.start()
 
     def close(self) -> None:
+        if self._prefetcher is not None:
+            self._prefetcher.shutdown(wait=True, cancel_futures=True)
         self._stop.set()
         if self._watcher is not None:
             self._watcher.join(timeout=5)

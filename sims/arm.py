@@ -69,19 +69,21 @@ JOINT_LIMIT = np.pi / 2
 STEP = np.pi / 60
 
 # --- Target: a fixed point, the centre of the paper's "target region". ---
-# m, (x, y) of the target centre: above the base and 1.3 m from it, well inside the reach, reachable with
-# every joint away from its limits (e.g. q = (60, -20, -30) degrees), and on the other side of the
-# workspace from the start pose, so the tip travels about 1.8 m and the three joints must all turn.
-TARGET = (0.5, 1.2)
+# m, (x, y) of the target centre: up and to the right of the base, 1.98 m from it, inside the 2.4 m reach.
+# It is reached with every joint far from its limits (q = (9.5, 43.5, 43.5) degrees leaves each joint 46.5
+# degrees inside them), so a good policy need not press a joint against a limit, where the linear model is
+# inexact; and it is 1.78 m from the start, above it, so all three joints must turn.
+TARGET = (1.4, 1.4)
 # m, radius of the target region around TARGET. It is descriptive only (the reward is the squared distance
 # to the centre, and reaching the region does not end the episode: a termination rule of the linear
 # model's rollouts tests one feature, and "inside a disc" is not one); tests use it as "reached".
 TARGET_RADIUS = 0.1
 
 # --- Start state: a rest pose with a little noise. ---
-# rad, joint angles of the rest pose, (-60, 60, 60) degrees: the upper arm hangs down and to the right, the
-# forearm is level and the hand points up; the tip starts at (1.6, -0.35) m, 1.84 m from the target.
-START_JOINT_ANGLES = (-np.pi / 3, np.pi / 3, np.pi / 3)
+# rad, joint angles of the rest pose, (-30, 30, 30) degrees: the arm reaches forward and slightly down in a
+# gentle curve, every joint 60 degrees inside its limits (a policy that turns a joint the wrong way takes 20
+# steps to reach the limit); the tip starts at (2.19, -0.20) m, 1.78 m below and right of the target.
+START_JOINT_ANGLES = (-np.pi / 6, np.pi / 6, np.pi / 6)
 # rad, each joint angle of the start pose is drawn uniformly in +-this (3 degrees) around the rest pose, so
 # a policy must work from nearby poses too and the model's rollouts start from observed, varied states.
 START_HALF_WIDTH = np.pi / 60

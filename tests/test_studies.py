@@ -543,3 +543,36 @@ def test_add_trial_creates_a_running_trial_told_like_any_other(studies, clock):
     done, _ = studies.tell("p", trial.id, value, trajectory)
     assert done.state == "complete" and studies.best("p").id == trial.id
     assert studies.ask("p").id == trial.id + 1
+
+
+def test_the_ask_after_a_tell_takes_the_suggestion_computed_ahead_and_it_equals_a_cold_ask(tmp_path):
+    """Prefetching changes when the work is done, never the theta: a server that computes the next
+    suggestion after each tell hands out exactly the thetas of one that computes them at each ask."""
+    ahead = Studies(open_store(f"sqlite:///{tmp_path / 'ahead.db'}"), prefetch=True)
+    cold = Studies(open_store(f"sqlite:///{tmp_path / 'cold.db'}"), prefetch=False)
+    for studies in (ahead, cold):
+        studies.create(SPEC)
+    for k in range(4):
+        a, c = ahead.ask("p"), cold.ask("p")
+        np.testing.assert_array_equal(a.theta, c.theta, err_msg=f"ask {k} differs with prefetching")
+        if k >= 2:
+            assert json.loads(a.info_json)["prefetched"], f"ask {k} did not use the suggestion computed ahead"
+        assert not json.loads(c.info_json)["prefetched"]
+        ret, trajectory = episode(a.theta, seed=k)
+        ahead.tell("p", a.id, ret, trajectory)
+        cold.tell("p", c.id, ret, trajectory)
+    ahead.close()
+    cold.close()
+
+
+def test_a_suggestion_computed_ahead_is_not_used_once_the_state_has_changed(tmp_path):
+    studies = Studies(open_store(f"sqlite:///{tmp_path / 's.db'}"), prefetch=True)
+    studies.create(SPEC)
+    for k in range(2):
+        trial = studies.ask("p")
+        studies.tell("p", trial.id, *episode(trial.theta, seed=k))
+    extra = studies.add_trial("p", [0.1, 0.2, 0.3, 0.4])  # a new running trial after the tell
+    trial = studies.ask("p")
+    assert not json.loads(trial.info_json)["prefetched"], "a stale suggestion ignored the new running trial"
+    assert np.abs(trial.theta - extra.theta).max() > 1e-9
+    studies.close()

@@ -160,6 +160,26 @@ class Optimizer:
         if requeue:
             self._requeued.append((key, theta))
 
+    def snapshot(self) -> Optimizer:
+        """An independent copy of the state, to compute a suggestion ahead of time in another thread.
+
+        Observations are shared (they are never modified); the containers that change are copied.
+        """
+        copy = object.__new__(Optimizer)
+        copy.__dict__.update(self.__dict__)
+        copy._observations = list(self._observations)
+        copy._running = dict(self._running)
+        copy._requeued = list(self._requeued)
+        return copy
+
+    def adopt(self, suggestion: Suggestion, snapshot: Optimizer) -> None:
+        """Take a suggestion that ``snapshot`` (made from this very state) computed: the same theta, the
+        same running trial and GP warm start as if this optimizer had been asked itself."""
+        if suggestion.info.source != "acquisition":
+            raise ValueError("only an acquisition suggestion can be adopted")
+        self.add_running(suggestion.key, suggestion.theta)
+        self._last_fit = snapshot._last_fit
+
     def withdraw_requeued(self, key: int) -> None:
         """Stop the theta of trial ``key`` from being asked again (its result arrived after all)."""
         self._requeued = [(k, theta) for k, theta in self._requeued if k != key]
