@@ -1,6 +1,6 @@
 """The 3-link planar arm, the task of section 4.3 of Wilson, Fern & Tadepalli (ECML 2010).
 
-Three rigid links in a vertical plane, joined by revolute joints, the first jointed to a fixed base at the
+Three rigid links in a plane, joined by revolute joints, the first jointed to a fixed base at the
 origin; the agent must bring the tip of the third link to a target point. The arm "responds kinematically
 to the applied torques": each step, each joint turns by a fixed ``STEP`` in the direction of its torque
 (-1 or +1), and stops at its limit. There are no masses, velocities or gravity; the state is the pose.
@@ -23,9 +23,9 @@ transition and reward function can be captured by the linear model"):
 - the change of (dx, dy) is, to first order in STEP,
   ``STEP * sum_i L_i (-sin(phi_i), cos(phi_i)) (u_1 + ... + u_i)``, i.e. products ``sin(s[i])*a[j]`` and
   ``cos(s[i])*a[j]`` (j <= i) of the feature vocabulary; the second-order part
-  ``-STEP^2/2 sum_i L_i (cos(phi_i), sin(phi_i)) (u_1 + ... + u_i)^2`` is captured by ``cos(s[i])`` and
-  ``sin(s[i])`` except for its cross terms ``u_j u_k cos(phi_i)``, which the vocabulary (products of two
-  terms) cannot express: a one-step error of order STEP^2 L_i;
+  ``-STEP^2/2 sum_i L_i (cos(phi_i), sin(phi_i)) (u_1 + ... + u_i)^2`` is, for u = +-1, captured by
+  ``cos(s[i])`` and ``sin(s[i])`` except for its cross terms ``u_j u_k cos(phi_i)``, which the vocabulary
+  (products of two terms) cannot express: a one-step error of order STEP^2 L_i;
 - the reward ``-(dx'^2 + dy'^2)`` is exactly ``-s'[3]*s'[3] - s'[4]*s'[4]``.
 
 A step that pushes a joint against its limit moves it less than the model predicts (not at all, at the
@@ -44,11 +44,10 @@ The kinematics are written once, vectorized over a leading batch axis (``tip_pos
 
 from __future__ import annotations
 
-from typing import Any
-
-import gymnasium
 import numpy as np
 from gymnasium import spaces
+
+from sims.episodes import BatchEnv, EpisodeBatch
 
 # --- Geometry. ---
 # m, lengths of the upper arm, forearm and hand: decreasing like a human arm's (or most robot arms'), so the
@@ -59,13 +58,14 @@ REACH = float(sum(LINK_LENGTHS))  # m, the largest distance of the tip from the 
 # --- Joint limits: the paper's "preventing each joint from moving through more than 180 degrees". ---
 # rad, each joint angle stays in [-JOINT_LIMIT, JOINT_LIMIT] relative to its parent link (the first
 # relative to the +x axis): exactly 180 degrees of travel, centred on the straight arm, so no link can fold
-# back onto its parent and the base joint sweeps the half plane x >= 0 like an arm mounted on a wall.
+# back onto its parent and the first link sweeps the half plane x >= 0, like an arm mounted on a wall.
 JOINT_LIMIT = np.pi / 2
 
 # --- Kinematic response to a torque. ---
 # rad, how far a joint turns in one step in the direction of its torque (3 degrees). Small, so the linear
-# model's second-order error (order STEP^2 L) is small, and large enough that the tip crosses the workspace
-# in a few dozen of the HORIZON steps (a joint sweeps its 180 degrees in 60 steps).
+# model's second-order error (order STEP^2 L) is small and the tip can be held within about 0.1 m of the
+# target, and large enough that a good policy brings the tip from the start to the target in about 10 of
+# the HORIZON steps (a joint sweeps its 180 degrees in 60 steps).
 STEP = np.pi / 60
 
 # --- Target: a fixed point, the centre of the paper's "target region". ---
@@ -74,23 +74,27 @@ STEP = np.pi / 60
 # degrees inside them), so a good policy need not press a joint against a limit, where the linear model is
 # inexact; and it is 1.78 m from the start, above it, so all three joints must turn.
 TARGET = (1.4, 1.4)
-# m, radius of the target region around TARGET. It is descriptive only (the reward is the squared distance
-# to the centre, and reaching the region does not end the episode: a termination rule of the linear
-# model's rollouts tests one feature, and "inside a disc" is not one); tests use it as "reached".
-TARGET_RADIUS = 0.1
+# m, radius of the target region around TARGET: two tip steps (one STEP of the base joint moves the tip
+# about 0.1 m at 2 m from the base), since an arm that moves in fixed steps cannot hold its tip much closer
+# than one step. It is descriptive only: the reward is the squared distance to the centre, and reaching the
+# region does not end the episode (a termination rule of the linear model's rollouts tests one feature, and
+# "inside a disc" is not one). Tests use it as "reached".
+TARGET_RADIUS = 0.2
 
 # --- Start state: a rest pose with a little noise. ---
 # rad, joint angles of the rest pose, (-30, 30, 30) degrees: the arm reaches forward and slightly down in a
-# gentle curve, every joint 60 degrees inside its limits (a policy that turns a joint the wrong way takes 20
-# steps to reach the limit); the tip starts at (2.19, -0.20) m, 1.78 m below and right of the target.
+# gentle curve, every joint at least 60 degrees inside its limits (a policy that turns a joint the wrong way
+# needs at least 20 steps to reach a limit); the tip starts at (2.19, -0.20) m, 1.78 m below and right of
+# the target.
 START_JOINT_ANGLES = (-np.pi / 6, np.pi / 6, np.pi / 6)
 # rad, each joint angle of the start pose is drawn uniformly in +-this (3 degrees) around the rest pose, so
 # a policy must work from nearby poses too and the model's rollouts start from observed, varied states.
 START_HALF_WIDTH = np.pi / 60
 
 # --- Episode length. ---
-# steps: about 30 to reach the target on a good policy and the rest to stay there; the return then measures
-# both how fast and how precisely the tip reaches the target.
+# steps: about 10 to reach the target on a good policy and 90 to stay there, so the return measures how
+# fast the tip gets there (most of a good return) and how closely it stays (the rest); a policy that turns
+# a joint the wrong way meets the joint's limit well before the end, which the return punishes.
 HORIZON = 100
 
 STATE_SIZE = 5  # (phi1, phi2, phi3, dx, dy)
@@ -157,7 +161,7 @@ def tip_position(link_angles: np.ndarray) -> np.ndarray:
 
 
 def states_from_joint_angles(joint_angles: np.ndarray) -> np.ndarray:
-    """(B, 5) states (phi1, phi2, phi3, dx, dy) of the poses given by (B, 3) joint angles within the limits."""
+    """(B, 5) states (phi1, phi2, phi3, dx, dy) of the poses of (B, 3) joint angles within the limits."""
     phi = link_angles(_check_joint_angles(joint_angles))
     return np.concatenate((phi, tip_position(phi) - _TARGET), axis=1)
 
@@ -207,7 +211,7 @@ def initial_states(rng: np.random.Generator, batch: int) -> np.ndarray:
     return states_from_joint_angles(q)
 
 
-class ArmBatch:
+class ArmBatch(EpisodeBatch):
     """A batch of independent 3-link planar arm episodes: the one arm simulator.
 
     ## Description
@@ -215,7 +219,7 @@ class ArmBatch:
     The 3-link planar arm of the MBOA paper (section 4.3): three links of 1.0, 0.8 and 0.6 m jointed in a
     chain to a base at the origin; each step, each joint turns by ``STEP`` = 3 degrees in the direction of
     its torque and stops at its limit (+-90 degrees relative to its parent link). The agent must bring the
-    tip to the target centre (0.5, 1.2) m and keep it there. The equations are in the module docstring;
+    tip to the target centre (1.4, 1.4) m and keep it there. The equations are in the module docstring;
     all episodes of the batch are stepped at once.
 
     ## Action Space
@@ -233,21 +237,22 @@ class ArmBatch:
     | 0   | phi1 = q1, angle of link 1 from +x           | rad  | -pi/2      | pi/2      |
     | 1   | phi2 = q1 + q2, angle of link 2 from +x      | rad  | -pi        | pi        |
     | 2   | phi3 = q1 + q2 + q3, angle of link 3 from +x | rad  | -3 pi/2    | 3 pi/2    |
-    | 3   | dx = tip x - target x                        | m    | -2.4 - 0.5 | 2.4 - 0.5 |
-    | 4   | dy = tip y - target y                        | m    | -2.4 - 1.2 | 2.4 - 1.2 |
+    | 3   | dx = tip x - target x                        | m    | -2.4 - 1.4 | 2.4 - 1.4 |
+    | 4   | dy = tip y - target y                        | m    | -2.4 - 1.4 | 2.4 - 1.4 |
 
-    Angles are counter-clockwise. The joint angles are the differences ``q = (phi1, phi2 - phi1, phi3 - phi2)``
-    (``joint_angles``), each in [-pi/2, pi/2]. (dx, dy) is always ``tip_position(phi) - TARGET``.
+    Angles are counter-clockwise. The joint angles are the differences
+    ``q = (phi1, phi2 - phi1, phi3 - phi2)`` (``joint_angles``), each in [-pi/2, pi/2]. (dx, dy) is always
+    ``tip_position(phi) - TARGET``.
 
     ## Rewards
 
-    ``r = -(dx'^2 + dy'^2)`` on the state reached (``distance_reward``): minus the squared distance in m^2 from
-    the tip to the target centre. No return is above 0; holding the start pose for 100 steps returns about
-    -339.
+    ``r = -(dx'^2 + dy'^2)`` on the state reached (``distance_reward``): minus the squared distance (m^2)
+    from the tip to the target centre. No return is above 0; holding the start pose for 100 steps returns
+    about -317, and a good policy (tip in the target region after about 10 steps) about -9.
 
     ## Starting State
 
-    Joint angles uniform in (-60, 60, 60) +- 3 degrees (``initial_states``), or given to ``reset``.
+    Joint angles uniform in (-30, 30, 30) +- 3 degrees (``initial_states``), or given to ``reset``.
 
     ## Episode End
 
@@ -273,36 +278,16 @@ class ArmBatch:
     ((2,), [False, False], [False, False])
     """
 
-    def __init__(self, batch: int, horizon: int = HORIZON) -> None:
-        if int(batch) != batch or batch < 1:
-            raise ValueError(f"batch must be a positive integer (number of episodes); got {batch!r}")
-        if int(horizon) != horizon or horizon < 1:
-            raise ValueError(f"horizon must be a positive integer (steps per episode); got {horizon!r}")
-        self.batch = int(batch)
-        self.horizon = int(horizon)
-        self._states: np.ndarray | None = None
-        self._truncated = np.zeros(self.batch, dtype=bool)
-        self._elapsed_steps = 0
-
-    @property
-    def states(self) -> np.ndarray:
-        """(B, 5) current states (a copy); frozen for episodes that have ended."""
-        if self._states is None:
-            raise RuntimeError("ArmBatch has no state yet: call reset(rng) first.")
-        return self._states.copy()
-
-    @property
-    def ended(self) -> np.ndarray:
-        """(B,) bool: the episode has been truncated (the arm task never terminates)."""
-        return self._truncated.copy()
-
-    @property
-    def elapsed_steps(self) -> int:
-        """Steps taken since the last reset (the same for all episodes of the batch)."""
-        return self._elapsed_steps
+    state_size = STATE_SIZE
+    default_horizon = HORIZON
+    state_names = "(phi1, phi2, phi3, dx, dy)"
+    initial_states = staticmethod(initial_states)
 
     def reset(
-        self, rng: np.random.Generator | None = None, joint_angles: np.ndarray | None = None
+        self,
+        rng: np.random.Generator | None = None,
+        joint_angles: np.ndarray | None = None,
+        states: np.ndarray | None = None,
     ) -> np.ndarray:
         """Start a new episode in every slot of the batch and return the (B, 5) start states.
 
@@ -312,54 +297,35 @@ class ArmBatch:
             Draws the start states with ``initial_states``; not used when ``joint_angles`` is given.
         joint_angles : (B, 3) array, optional
             Start from these joint angles (rad, within the limits) instead, e.g. to replay a trajectory.
+        states : (B, 5) array, optional
+            Start from these full states (consistent angles and tip offset) instead.
         """
+        if states is not None:
+            return super().reset(states=states)
         if joint_angles is None:
             if rng is None:
                 raise ValueError(
                     "reset needs an rng (np.random.default_rng(seed)) or explicit start joint angles"
                 )
-            start = initial_states(rng, self.batch)
-        else:
-            start = states_from_joint_angles(joint_angles)
-            if start.shape[0] != self.batch:
-                raise ValueError(
-                    f"joint_angles must hold one start pose per episode ({self.batch}); got {start.shape[0]}"
-                )
-        self._states = start
-        self._truncated = np.zeros(self.batch, dtype=bool)
-        self._elapsed_steps = 0
-        return self._states.copy()
+            return super().reset(rng)
+        start = states_from_joint_angles(joint_angles)
+        if start.shape[0] != self.batch:
+            raise ValueError(
+                f"joint_angles must hold one start pose per episode ({self.batch}); got {start.shape[0]}"
+            )
+        return super().reset(states=start)
 
-    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Turn each joint of each episode by one STEP in the direction of its torque.
+    def _check_actions(self, actions: np.ndarray) -> np.ndarray:
+        return _check_actions(actions, self.batch)
 
-        Parameters
-        ----------
-        actions : (B, 3) array
-            Torques; only their signs count. Ignored for episodes that have ended.
-
-        Returns
-        -------
-        next_states : (B, 5) array
-        rewards : (B,) array
-            Minus the squared tip-target distance of the state reached; 0 for episodes that had already ended.
-        terminated : (B,) bool
-            Always False: the task has no termination.
-        truncated : (B,) bool
-            The episode has reached the horizon, on this step or before.
-        """
-        if self._states is None:
-            raise RuntimeError("ArmBatch.step called before reset: call reset(rng) first.")
-        running = ~self._truncated
-        proposed = dynamics(self._states, actions)
-        self._elapsed_steps += 1
-        rewards = np.where(running, distance_reward(proposed), 0.0)
-        self._states = np.where(running[:, None], proposed, self._states)
-        self._truncated = self._truncated | (running & (self._elapsed_steps >= self.horizon))
-        return self._states.copy(), rewards, np.zeros(self.batch, dtype=bool), self._truncated.copy()
+    def _advance(self, states: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Turn each joint by one STEP in the direction of its torque (only the signs count): the next states,
+        minus the squared tip-target distance of the state reached, and no termination (the arm has none)."""
+        proposed = dynamics(states, actions)
+        return proposed, distance_reward(proposed), np.zeros(len(states), dtype=bool)
 
 
-class ArmEnv(gymnasium.Env[np.ndarray, np.ndarray]):
+class ArmEnv(BatchEnv):
     """The 3-link planar arm for one episode with Gymnasium's ``Env`` API: an ``ArmBatch`` of one.
 
     The task (kinematics, reward, start state, episode end) is the one specified in ``ArmBatch``; only the
@@ -373,11 +339,11 @@ class ArmEnv(gymnasium.Env[np.ndarray, np.ndarray]):
     ## Observation Space
 
     ``Box(low, high, shape=(5,), dtype=float64)`` with the table of ``ArmBatch``: (phi1, phi2, phi3, dx, dy)
-    within (-pi/2, -pi, -3pi/2, -2.9, -3.6) and (pi/2, pi, 3pi/2, 1.9, 1.2).
+    within (-pi/2, -pi, -3pi/2, -3.8, -3.8) and (pi/2, pi, 3pi/2, 1.0, 1.0).
 
     ## Rewards, Starting State, Episode End
 
-    As in ``ArmBatch``: ``-(dx'^2 + dy'^2)`` per step, joint angles (-60, 60, 60) +- 3 degrees, no
+    As in ``ArmBatch``: ``-(dx'^2 + dy'^2)`` per step, joint angles (-30, 30, 30) +- 3 degrees, no
     termination, truncation at the horizon. The Env truncates by itself; do not wrap it in ``TimeLimit``.
     Stepping after the episode has ended returns the frozen state, reward 0 and the same flags.
 
@@ -392,44 +358,26 @@ class ArmEnv(gymnasium.Env[np.ndarray, np.ndarray]):
     within the limits) instead of a random one.
     """
 
-    metadata = {"render_modes": [], "render_fps": 30}
+    metadata = {"render_modes": [], "render_fps": 30}  # no rendering; the kinematic arm has no time step
+
+    batch_class = ArmBatch
+    action_size = ACTION_SIZE
+    action_description = "one torque per joint"
+    start_option = "joint_angles"
 
     def __init__(self, horizon: int = HORIZON, render_mode: str | None = None) -> None:
-        if render_mode is not None:
-            raise ValueError(f"ArmEnv has no rendering; render_mode must be None, got {render_mode!r}")
-        self.render_mode = render_mode
-        self._episode = ArmBatch(batch=1, horizon=horizon)
+        super().__init__(horizon, render_mode)
         angle_high = np.array([1.0, 2.0, 3.0]) * JOINT_LIMIT
         low = np.concatenate((-angle_high, -REACH - _TARGET))
         high = np.concatenate((angle_high, REACH - _TARGET))
         self.observation_space = spaces.Box(low, high, dtype=np.float64)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(ACTION_SIZE,), dtype=np.float64)
 
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
-        super().reset(seed=seed)
-        options = {} if options is None else options
-        unknown = set(options) - {"joint_angles"}
-        if unknown:
-            raise ValueError(
-                f"ArmEnv.reset understands only the option 'joint_angles'; got {sorted(unknown)}"
-            )
-        if "joint_angles" in options:
-            q = np.asarray(options["joint_angles"], dtype=np.float64)
-            if q.shape != (ACTION_SIZE,):
-                raise ValueError(f"options['joint_angles'] must be (q1, q2, q3) in rad; got shape {q.shape}")
-            states = self._episode.reset(joint_angles=q[None, :])
-        else:
-            states = self._episode.reset(self.np_random)
-        return states[0], {}
-
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        torques = np.asarray(action, dtype=np.float64)
-        if torques.size != ACTION_SIZE:
-            raise ValueError(f"the action is one torque per joint, shape (3,); got shape {torques.shape}")
-        states, rewards, terminated, truncated = self._episode.step(torques.reshape(1, ACTION_SIZE))
-        return states[0], float(rewards[0]), bool(terminated[0]), bool(truncated[0]), {}
+    def _start_states(self, value) -> np.ndarray:
+        q = np.asarray(value, dtype=np.float64)
+        if q.shape != (ACTION_SIZE,):
+            raise ValueError(f"options['joint_angles'] must be (q1, q2, q3) in rad; got shape {q.shape}")
+        return states_from_joint_angles(q[None, :])
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -438,9 +386,11 @@ class ArmEnv(gymnasium.Env[np.ndarray, np.ndarray]):
 
 POLICY_DISTANCE_SCALE = 1.0  # m: (dx, dy) are divided by this before the policy's linear map
 POLICY_ANGLE_SCALE = np.pi  # rad: the scale of the angles, which the policy does not look at
-# The logit per metre of offset at |theta| = 1: 20 / m, so a controller with |theta_k| near 1 turns its
-# joint the same way with probability > 0.88 while the tip is more than 0.1 m off along its direction, and
-# dithers only inside the target region.
+# per m: the logit of a controller with |theta_k| = 1 per metre of offset along its direction. Such a
+# controller turns its joint the same way with probability > 0.88 while the tip is more than 0.1 m off (one
+# tip step), and dithers only closer than that, so thetas in [-1, 1]^6 range from near-deterministic
+# controllers to near-random ones. With gain 40 or 80 a good theta does barely better (measured: -9.2
+# against -9.4 for the same theta).
 POLICY_GAIN = 20.0
 MODEL_ROLLOUTS = 10  # N of eq. 11; the randomness is the logistic policy's and the start pose's
 

@@ -27,11 +27,10 @@ and ``CartPoleEnv`` is the Gymnasium ``Env`` for one episode, a ``CartPoleBatch`
 
 from __future__ import annotations
 
-from typing import Any
-
-import gymnasium
 import numpy as np
 from gymnasium import spaces
+
+from sims.episodes import BatchEnv, EpisodeBatch
 
 # --- Physics: Barto, Sutton & Anderson (1983), Sutton & Barto's pole.c, Gymnasium's CartPoleEnv. ---
 GRAVITY = 9.8  # m/s^2, gravitational acceleration
@@ -171,7 +170,7 @@ def initial_states(rng: np.random.Generator, batch: int) -> np.ndarray:
     return rng.uniform(-START_HALF_WIDTH, START_HALF_WIDTH, size=(batch, STATE_SIZE))
 
 
-class CartPoleBatch:
+class CartPoleBatch(EpisodeBatch):
     """A batch of independent cart-pole episodes: the one cart-pole simulator.
 
     ## Description
@@ -240,100 +239,24 @@ class CartPoleBatch:
     ((3,), [False, False, False], [False, False, False])
     """
 
-    def __init__(self, batch: int, horizon: int = HORIZON) -> None:
-        if int(batch) != batch or batch < 1:
-            raise ValueError(f"batch must be a positive integer (number of episodes); got {batch!r}")
-        if int(horizon) != horizon or horizon < 1:
-            raise ValueError(f"horizon must be a positive integer (steps per episode); got {horizon!r}")
-        self.batch = int(batch)
-        self.horizon = int(horizon)
-        self._states: np.ndarray | None = None
-        self._terminated = np.zeros(self.batch, dtype=bool)
-        self._truncated = np.zeros(self.batch, dtype=bool)
-        self._elapsed_steps = 0
+    state_size = STATE_SIZE
+    default_horizon = HORIZON
+    horizon_reward = HORIZON_REWARD
+    state_names = "(x, x_dot, theta, theta_dot)"
+    initial_states = staticmethod(initial_states)
 
-    @property
-    def states(self) -> np.ndarray:
-        """(B, 4) current states (a copy); frozen for episodes that have ended."""
-        if self._states is None:
-            raise RuntimeError("CartPoleBatch has no state yet: call reset(rng) first.")
-        return self._states.copy()
+    def _check_actions(self, actions: np.ndarray) -> np.ndarray:
+        return _check_forces(actions, self.batch)
 
-    @property
-    def ended(self) -> np.ndarray:
-        """(B,) bool: the episode has terminated or been truncated."""
-        return self._terminated | self._truncated
-
-    @property
-    def elapsed_steps(self) -> int:
-        """Steps taken since the last reset (the same for all episodes of the batch)."""
-        return self._elapsed_steps
-
-    def reset(self, rng: np.random.Generator | None = None, states: np.ndarray | None = None) -> np.ndarray:
-        """Start a new episode in every slot of the batch and return the (B, 4) start states.
-
-        Parameters
-        ----------
-        rng : numpy.random.Generator
-            Draws the start states with ``initial_states``; not used when ``states`` is given.
-        states : (B, 4) array, optional
-            Start the episodes from these states instead (e.g. to replay a trajectory).
-        """
-        if states is None:
-            if rng is None:
-                raise ValueError("reset needs an rng (np.random.default_rng(seed)) or explicit start states")
-            start = initial_states(rng, self.batch)
-        else:
-            start = _check_states(states).copy()
-            if start.shape[0] != self.batch:
-                raise ValueError(
-                    f"states must hold one start state per episode ({self.batch}); got {start.shape}"
-                )
-        self._states = start
-        self._terminated = np.zeros(self.batch, dtype=bool)
-        self._truncated = np.zeros(self.batch, dtype=bool)
-        self._elapsed_steps = 0
-        return self._states.copy()
-
-    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Apply one force to each episode for TAU seconds.
-
-        Parameters
-        ----------
-        actions : (B,) or (B, 1) array
-            Forces in newtons, clipped to [-FORCE_MAX, FORCE_MAX]. Ignored for episodes that have ended.
-
-        Returns
-        -------
-        next_states : (B, 4) array
-        rewards : (B,) array
-            As in the class docstring; 0 for episodes that had already ended.
-        terminated : (B,) bool
-            The episode has failed, on this step or before.
-        truncated : (B,) bool
-            The episode has reached the horizon without failing, on this step or before.
-        """
-        if self._states is None:
-            raise RuntimeError("CartPoleBatch.step called before reset: call reset(rng) first.")
-        forces = _check_forces(actions, self.batch)
-        running = ~(self._terminated | self._truncated)
-        proposed = dynamics(self._states, forces)
-        self._elapsed_steps += 1
+    def _advance(self, states: np.ndarray, forces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Apply one force (N, clipped to +-FORCE_MAX) to each episode for TAU seconds: the next states, the
+        shaping reward (``FAILURE_REWARD`` on a failing step) and which episodes fail."""
+        proposed = dynamics(states, forces)
         fails = failed(proposed)
-        reaches_horizon = ~fails & (self._elapsed_steps >= self.horizon)
-        rewards = np.where(
-            fails,
-            FAILURE_REWARD,
-            shaping_reward(self._states, proposed) + np.where(reaches_horizon, HORIZON_REWARD, 0.0),
-        )
-        rewards = np.where(running, rewards, 0.0)
-        self._states = np.where(running[:, None], proposed, self._states)
-        self._terminated = self._terminated | (running & fails)
-        self._truncated = self._truncated | (running & reaches_horizon)
-        return self._states.copy(), rewards, self._terminated.copy(), self._truncated.copy()
+        return proposed, np.where(fails, FAILURE_REWARD, shaping_reward(states, proposed)), fails
 
 
-class CartPoleEnv(gymnasium.Env[np.ndarray, np.ndarray]):
+class CartPoleEnv(BatchEnv):
     """The cart-pole task for one episode with Gymnasium's ``Env`` API: a ``CartPoleBatch`` of one.
 
     The task (physics, reward, start state, episode end) is the one specified in ``CartPoleBatch``; only the
@@ -369,41 +292,14 @@ class CartPoleEnv(gymnasium.Env[np.ndarray, np.ndarray]):
     """
 
     metadata = {"render_modes": [], "render_fps": int(round(1 / TAU))}
+    batch_class = CartPoleBatch
+    action_description = "one force in newtons"
 
     def __init__(self, horizon: int = HORIZON, render_mode: str | None = None) -> None:
-        if render_mode is not None:
-            raise ValueError(f"CartPoleEnv has no rendering; render_mode must be None, got {render_mode!r}")
-        self.render_mode = render_mode
-        self._episode = CartPoleBatch(batch=1, horizon=horizon)
+        super().__init__(horizon, render_mode)
         high = np.array([2 * X_LIMIT, np.inf, 2 * THETA_LIMIT, np.inf], dtype=np.float64)
         self.observation_space = spaces.Box(-high, high, dtype=np.float64)
         self.action_space = spaces.Box(-FORCE_MAX, FORCE_MAX, shape=(1,), dtype=np.float64)
-
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
-        super().reset(seed=seed)
-        options = {} if options is None else options
-        unknown = set(options) - {"state"}
-        if unknown:
-            raise ValueError(f"CartPoleEnv.reset understands only the option 'state'; got {sorted(unknown)}")
-        if "state" in options:
-            state = np.asarray(options["state"], dtype=np.float64)
-            if state.shape != (STATE_SIZE,):
-                raise ValueError(
-                    f"options['state'] must be (x, x_dot, theta, theta_dot); got shape {state.shape}"
-                )
-            states = self._episode.reset(states=state[None, :])
-        else:
-            states = self._episode.reset(self.np_random)
-        return states[0], {}
-
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        force = np.asarray(action, dtype=np.float64)
-        if force.size != 1:
-            raise ValueError(f"the action is one force in newtons, shape (1,); got shape {force.shape}")
-        states, rewards, terminated, truncated = self._episode.step(force.reshape(1))
-        return states[0], float(rewards[0]), bool(terminated[0]), bool(truncated[0]), {}
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -28,11 +28,10 @@ The dynamics are written once, vectorized over a leading batch axis (``dynamics`
 
 from __future__ import annotations
 
-from typing import Any
-
-import gymnasium
 import numpy as np
 from gymnasium import spaces
+
+from sims.episodes import BatchEnv, EpisodeBatch
 
 # --- Dynamics: Sutton & Barto (1998), Gymnasium's MountainCarEnv. Time is counted in steps, distance in
 #     the track's position units (the track runs from -1.2 to 0.6). ---
@@ -53,10 +52,12 @@ STEP_REWARD = -1.0  # per step, the paper's "At each step the agent receives a r
 GOAL_REWARD = 100.0  # once, added on the step that reaches the apex: "it receives 100 reward"
 
 # --- Episode length: chosen (the paper does not say). ---
-# steps. Gymnasium's TimeLimit is 200; the classic "push in the direction of the velocity" reaches the apex
-# in 80-125 steps from every start, so 200 is already enough for good policies, but 400 gives mediocre
-# policies (a weak or partly wrong push) room to succeed too. That makes the return a graded, not an
-# all-or-nothing, signal over the policy space, which both BOA and the model's rollouts need.
+# steps. Gymnasium's TimeLimit is 200. The deterministic "push in the direction of the velocity" (0 counting
+# as right) reaches the apex in 113-125 steps from every start, and the preset's policy theta_v = 1 in 84-212,
+# so 200 would already do for good policies; 400 gives mediocre ones (a weak or partly wrong push) room to
+# succeed too: 6% of the policies drawn uniformly from [-1, 1]^8 reach the apex in 5 of 5 episodes within 400
+# steps, against 2.4% within 200 (and 8.9% within 1000, at 2.5 times the cost of a model rollout). A
+# return that is not -HORIZON almost everywhere is what both BOA and the model's rollouts need.
 HORIZON = 400
 
 # --- Start state: Gymnasium's. The paper starts "from a fixed position at the base of a hill"; the valley
@@ -150,7 +151,7 @@ def initial_states(rng: np.random.Generator, batch: int) -> np.ndarray:
     return np.stack((position, np.zeros(batch)), axis=1)
 
 
-class MountainCarBatch:
+class MountainCarBatch(EpisodeBatch):
     """A batch of independent mountain-car episodes: the one mountain-car simulator.
 
     ## Description
@@ -210,95 +211,23 @@ class MountainCarBatch:
     ([-1.0, -1.0, -1.0], [False, False, False], [False, False, False])
     """
 
-    def __init__(self, batch: int, horizon: int = HORIZON) -> None:
-        if int(batch) != batch or batch < 1:
-            raise ValueError(f"batch must be a positive integer (number of episodes); got {batch!r}")
-        if int(horizon) != horizon or horizon < 1:
-            raise ValueError(f"horizon must be a positive integer (steps per episode); got {horizon!r}")
-        self.batch = int(batch)
-        self.horizon = int(horizon)
-        self._states: np.ndarray | None = None
-        self._terminated = np.zeros(self.batch, dtype=bool)
-        self._truncated = np.zeros(self.batch, dtype=bool)
-        self._elapsed_steps = 0
+    state_size = STATE_SIZE
+    default_horizon = HORIZON
+    state_names = "(position, velocity)"
+    initial_states = staticmethod(initial_states)
 
-    @property
-    def states(self) -> np.ndarray:
-        """(B, 2) current states (a copy); frozen for episodes that have ended."""
-        if self._states is None:
-            raise RuntimeError("MountainCarBatch has no state yet: call reset(rng) first.")
-        return self._states.copy()
+    def _check_actions(self, actions: np.ndarray) -> np.ndarray:
+        return _check_actions(actions, self.batch)
 
-    @property
-    def ended(self) -> np.ndarray:
-        """(B,) bool: the episode has terminated or been truncated."""
-        return self._terminated | self._truncated
-
-    @property
-    def elapsed_steps(self) -> int:
-        """Steps taken since the last reset (the same for all episodes of the batch)."""
-        return self._elapsed_steps
-
-    def reset(self, rng: np.random.Generator | None = None, states: np.ndarray | None = None) -> np.ndarray:
-        """Start a new episode in every slot of the batch and return the (B, 2) start states.
-
-        Parameters
-        ----------
-        rng : numpy.random.Generator
-            Draws the start states with ``initial_states``; not used when ``states`` is given.
-        states : (B, 2) array, optional
-            Start the episodes from these states instead (e.g. the paper's fixed start at the valley floor).
-        """
-        if states is None:
-            if rng is None:
-                raise ValueError("reset needs an rng (np.random.default_rng(seed)) or explicit start states")
-            start = initial_states(rng, self.batch)
-        else:
-            start = _check_states(states).copy()
-            if start.shape[0] != self.batch:
-                raise ValueError(
-                    f"states must hold one start state per episode ({self.batch}); got {start.shape}"
-                )
-        self._states = start
-        self._terminated = np.zeros(self.batch, dtype=bool)
-        self._truncated = np.zeros(self.batch, dtype=bool)
-        self._elapsed_steps = 0
-        return self._states.copy()
-
-    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Apply one acceleration to each episode for one step.
-
-        Parameters
-        ----------
-        actions : (B,) or (B, 1) array
-            Accelerations -1 or +1 (others by their sign, 0 as +1). Ignored for episodes that have ended.
-
-        Returns
-        -------
-        next_states : (B, 2) array
-        rewards : (B,) array
-            -1, or 99 on the step that reaches the apex; 0 for episodes that had already ended.
-        terminated : (B,) bool
-            The episode has reached the apex, on this step or before.
-        truncated : (B,) bool
-            The episode has reached the horizon without reaching the apex, on this step or before.
-        """
-        if self._states is None:
-            raise RuntimeError("MountainCarBatch.step called before reset: call reset(rng) first.")
-        actions = _check_actions(actions, self.batch)
-        running = ~(self._terminated | self._truncated)
-        proposed = dynamics(self._states, actions)
-        self._elapsed_steps += 1
+    def _advance(self, states: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Apply one acceleration (-1 or +1; others by their sign, 0 as +1) to each episode for one step: the
+        next states, -1 per step (99 on the step that reaches the apex) and which episodes reach it."""
+        proposed = dynamics(states, actions)
         goal = reached_goal(proposed)
-        reaches_horizon = ~goal & (self._elapsed_steps >= self.horizon)
-        rewards = np.where(running, STEP_REWARD + np.where(goal, GOAL_REWARD, 0.0), 0.0)
-        self._states = np.where(running[:, None], proposed, self._states)
-        self._terminated = self._terminated | (running & goal)
-        self._truncated = self._truncated | (running & reaches_horizon)
-        return self._states.copy(), rewards, self._terminated.copy(), self._truncated.copy()
+        return proposed, STEP_REWARD + np.where(goal, GOAL_REWARD, 0.0), goal
 
 
-class MountainCarEnv(gymnasium.Env[np.ndarray, np.ndarray]):
+class MountainCarEnv(BatchEnv):
     """The mountain-car task for one episode with Gymnasium's ``Env`` API: a ``MountainCarBatch`` of one.
 
     The task (dynamics, reward, start state, episode end) is the one specified in ``MountainCarBatch``;
@@ -336,61 +265,56 @@ class MountainCarEnv(gymnasium.Env[np.ndarray, np.ndarray]):
 
     metadata = {"render_modes": [], "render_fps": 30}
 
+    batch_class = MountainCarBatch
+    action_description = "one acceleration (-1 or +1)"
+
     def __init__(self, horizon: int = HORIZON, render_mode: str | None = None) -> None:
-        if render_mode is not None:
-            raise ValueError(
-                f"MountainCarEnv has no rendering; render_mode must be None, got {render_mode!r}"
-            )
-        self.render_mode = render_mode
-        self._episode = MountainCarBatch(batch=1, horizon=horizon)
+        super().__init__(horizon, render_mode)
         low = np.array([MIN_POSITION, -MAX_SPEED], dtype=np.float64)
         high = np.array([MAX_POSITION, MAX_SPEED], dtype=np.float64)
         self.observation_space = spaces.Box(low, high, dtype=np.float64)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float64)
 
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
-        super().reset(seed=seed)
-        options = {} if options is None else options
-        unknown = set(options) - {"state"}
-        if unknown:
-            raise ValueError(
-                f"MountainCarEnv.reset understands only the option 'state'; got {sorted(unknown)}"
-            )
-        if "state" in options:
-            state = np.asarray(options["state"], dtype=np.float64)
-            if state.shape != (STATE_SIZE,):
-                raise ValueError(f"options['state'] must be (position, velocity); got shape {state.shape}")
-            states = self._episode.reset(states=state[None, :])
-        else:
-            states = self._episode.reset(self.np_random)
-        return states[0], {}
-
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        acceleration = np.asarray(action, dtype=np.float64)
-        if acceleration.size != 1:
-            raise ValueError(
-                f"the action is one acceleration (-1 or +1), shape (1,); got shape {acceleration.shape}"
-            )
-        states, rewards, terminated, truncated = self._episode.step(acceleration.reshape(1))
-        return states[0], float(rewards[0]), bool(terminated[0]), bool(truncated[0]), {}
-
 
 # ---------------------------------------------------------------------------------------------------------
-# The study preset: the paper's logistic policy (8 parameters) and linear models (eq. 18).
+# The study preset: the paper's logistic policy (section 4.4, 8 parameters) and linear models (eq. 18).
 
 POLICY_SCALE = (1.2, MAX_SPEED)
-"""Observation scaling of the policy: the largest |position| and the largest speed, so both scaled state
-components lie in [-1, 1] and every feature below in [-1, 1] too."""
+"""Observation scaling of the policy: the largest |position| (the left wall) and the largest speed, so both
+scaled state components, and with them every policy feature, lie in [-1, 1]."""
 POLICY_FEATURES = ["1", "s[0]", "s[1]", "s[0]*s[1]", "s[0]*s[0]", "s[1]*s[1]", "|s[0]|", "|s[1]|"]
+"""phi of the logistic policy P(a = +1 | s) = sigmoid(POLICY_GAIN theta . phi(s / POLICY_SCALE)): the full
+quadratic in (x, v), plus |x| and |v|, which with x and v give piecewise-linear terms
+(max(v, 0) = (v + |v|) / 2), so the push can depend differently on the speed when moving left and when moving
+right, and on the position left and right of x = 0. "Push in the direction of the velocity" is
+theta = (0, 0, 1, 0, 0, 0, 0, 0)."""
+# the logit is POLICY_GAIN theta . phi. With theta_v = 1 the push follows the velocity with probability
+# > 0.95 once |v| > 0.15 MAX_SPEED (> 0.99 once |v| > 0.23 MAX_SPEED), so policies inside [-1, 1]^8 can be
+# near-deterministic over a swing while staying random near its turning points.
 POLICY_GAIN = 20.0
-TRANSITION_FEATURES = ["1", "s[1]", "a[0]", "s[0]*s[0]", "cos(s[0])", "cos(s[0])*cos(s[0])", "s[0]*sin(s[0])"]
-MODEL_ROLLOUTS = 10
+TRANSITION_FEATURES = [
+    "1",
+    "s[1]",
+    "a[0]",
+    "s[0]*s[0]",
+    "cos(s[0])",
+    "cos(s[0])*cos(s[0])",
+    "s[0]*sin(s[0])",
+]
+"""f(s, a) of the linear model of the change of state (eq. 18). Both changes are v + FORCE a - GRAVITY cos(3x)
+(position) and FORCE a - GRAVITY cos(3x) (velocity) away from the left wall and the speed clip: "1", "s[1]"
+and "a[0]" are terms of them, and cos(3x), which the vocabulary cannot write (its cos applies to the raw x and
+a product has two factors, while cos(3x) = 4 cos^3 x - 3 cos x), is approximated by the even terms x^2,
+cos x, cos^2 x and x sin x (with "1": max error 2.1e-4 over the track [-1.2, 0.6], 5e-7 of velocity per
+step). What stays out of reach of any linear model, as the paper says, is the inelastic left wall and the
+speed clip, met only by some policies."""
+MODEL_ROLLOUTS = 10  # N of eq. 11; the randomness is the start position and the logistic policy's draws
 
 
 def preset(name: str = "mountain_car", algorithm: str = "mboa", seed: int = 0, **overrides):
-    """The mountain-car StudySpec."""
+    """The mountain-car StudySpec: a logistic policy with 8 parameters on the scaled (x, v), a linear model
+    of the change of state (``TRANSITION_FEATURES``), the reward model "1" (-1 per step, learned exactly)
+    and the apex as a termination rule whose reward, -1 + 100, is the real task's reward of that step."""
     from client.schema import StudySpec
 
     spec = {
@@ -409,7 +333,10 @@ def preset(name: str = "mountain_car", algorithm: str = "mboa", seed: int = 0, *
         "model": {
             "transition_features": list(TRANSITION_FEATURES),
             "reward_features": ["1"],
-            "termination": [{"feature": "s[0]", "above": GOAL_POSITION, "reward": STEP_REWARD + GOAL_REWARD}],
+            # x' > 0.5 where the task has x' >= 0.5: the same but for x' exactly 0.5 (rules are strict).
+            "termination": [
+                {"feature": "s[0]", "above": GOAL_POSITION, "reward": STEP_REWARD + GOAL_REWARD},
+            ],
             "horizon": HORIZON,
             "horizon_reward": 0.0,
             "rollouts": MODEL_ROLLOUTS,
