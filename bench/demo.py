@@ -82,9 +82,8 @@ def run_in_process(
             env, policy, suggestion.theta, rng, spec.model.horizon if spec.model else None
         )
         optimizer.tell(suggestion.key, ret, trajectory)
-        record.add(
-            suggestion.key, ret, len(trajectory.rewards), suggestion.info.beta, suggestion.info.seconds
-        )
+        info = suggestion.info
+        record.add(suggestion.key, ret, len(trajectory.rewards), info.beta, info.seconds, info.source)
         if on_episode is not None:
             on_episode(record)
     return record

@@ -6,8 +6,9 @@ models of the task's preset (eq. 18); other episodes of other random policies ar
 
 - One-step error: the RMS error of the predicted change of state on the held-out transitions, relative
   to the standard deviation of the true change (0 is perfect, 1 is no better than predicting the mean).
-- Return error: for a few policies, the Monte-Carlo model return m(D, theta) (eq. 11, the preset's
-  rollouts) against the true mean return of 10 real episodes; reported as |m - eta| / (spread of eta over
+- Return error: for six policies (the three best of 60 random ones, by one episode each, and three
+  random ones), the Monte-Carlo model return m(D, theta) (eq. 11, the preset's rollouts) against the true
+  mean return of 10 real episodes; reported as |m - eta| / (spread of eta over
   the policies) and the correlation of m with eta.
 
     python -m bench.model_quality [--tasks cartpole,mountain_car,arm,acrobot] [--write docs/results/model_quality.md]
@@ -29,7 +30,7 @@ from service.optimizer.models import learn_model
 from service.optimizer.rollouts import Termination, draw_common_random_numbers, model_mean
 from sims import get_task, tasks
 
-N_TRAIN, N_HELD_OUT, N_POLICIES, N_TRUE = 12, 6, 6, 10
+N_TRAIN, N_HELD_OUT, N_POLICIES, N_TRUE, N_CANDIDATES = 12, 6, 6, 10, 60
 
 
 def run(task_name: str, seed: int) -> dict:
@@ -43,7 +44,13 @@ def run(task_name: str, seed: int) -> dict:
         return [episode_from(run_episode(env, policy, theta, rng, horizon)[1]) for theta in thetas]
 
     d = spec.n_params
-    policies = rng.uniform(-1, 1, (N_POLICIES, d))
+    # Half the policies are the best of a random search (so that tasks where random policies all fail,
+    # like the acrobot, still have policies whose returns differ), half are random.
+    candidates = rng.uniform(-1, 1, (N_CANDIDATES, d))
+    first_returns = np.array([run_episode(env, policy, th, rng, horizon)[0] for th in candidates])
+    order = np.argsort(first_returns)[::-1]
+    best = candidates[order[: N_POLICIES // 2]]
+    policies = np.vstack([best, rng.uniform(-1, 1, (N_POLICIES - len(best), d))])
     train = episodes(rng.uniform(-1, 1, (N_TRAIN, d))) + episodes(policies)
     held_out = episodes(rng.uniform(-1, 1, (N_HELD_OUT, d)))
     transition, reward, termination_features = compile_model_features(spec)

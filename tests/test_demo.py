@@ -46,3 +46,11 @@ def test_demo_json_over_http():
     assert result.returncode == 0, result.stderr
     data = json.loads(result.stdout)
     assert len(data["returns"]) == 3 and data["best"] == max(data["returns"])
+
+
+def test_the_in_process_demo_prints_a_line_per_episode_and_the_ask_times():
+    result = mboa("demo", "--task", "cartpole", "--episodes", "3", "--seed", "0", "--workers", "0")
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.strip().splitlines()
+    assert len([line for line in lines if line.split() and line.split()[0].isdigit()]) == 3
+    assert "median ask" in lines[-1] and "(expected improvement)" in lines[-1], lines[-1]

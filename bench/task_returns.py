@@ -1,0 +1,68 @@
+"""The best return MBOA and BOA reach in a few episodes on each of the paper's tasks, per seed.
+
+Each run is the in-process study of ``mboa demo --workers 0`` (the task's preset, the optimizer and the
+environment directly), so it is deterministic for a seed.
+
+    python -m bench.task_returns [--episodes 20] [--seeds 0,1,2] [--write docs/results/task_returns.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+
+from bench.demo import run_in_process
+from sims import tasks
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--tasks", default=",".join(tasks()))
+    parser.add_argument("--write", default=None)
+    args = parser.parse_args(argv)
+    seeds = [int(s) for s in args.seeds.split(",")]
+    started = time.monotonic()
+    lines = [
+        f"| task | algorithm | best return in {args.episodes} episodes, per seed {seeds} | mean of the per-seed "
+        "best | episode of the best, per seed | median ask [s] | median beta |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for task in args.tasks.split(","):
+        for algorithm in ("mboa", "boa"):
+            records = [run_in_process(task, args.episodes, seed, algorithm) for seed in seeds]
+            bests = [r.best for r in records]
+            at = [int(np.argmax(r.returns)) + 1 for r in records]
+            asks = [
+                s
+                for r in records
+                for s, src in zip(r.ask_seconds, r.sources, strict=True)
+                if src == "acquisition"
+            ]
+            betas = [b for r in records for b in r.beta if b is not None]
+            beta = f"{np.median(betas):.2f}" if betas else "-"
+            lines.append(
+                f"| {task} | {algorithm} | {', '.join(f'{b:.1f}' for b in bests)} | {np.mean(bests):.1f} | "
+                f"{', '.join(map(str, at))} | {np.median(asks):.3f} | {beta} |"
+            )
+            print(lines[-1], flush=True)
+    text = "\n".join(lines)
+    wall = time.monotonic() - started
+    context = f"In-process studies (`mboa demo --workers 0`), the tasks' presets; wall {wall:.0f} s."
+    print(context)
+    if args.write:
+        command = " ".join(sys.argv[1:] if argv is None else argv)
+        with open(args.write, "w") as out:
+            out.write(
+                f"# Best return per task in a few episodes\n\nCommand: `python -m bench.task_returns {command}`\n\n"
+                f"{text}\n\n{context}\n"
+            )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
