@@ -52,7 +52,7 @@ from __future__ import annotations
 import numpy as np
 from gymnasium import spaces
 
-from sims.episodes import BatchEnv, EpisodeBatch
+from sims.episodes import BatchEnv, EpisodeBatch, check_actions
 
 # --- Physics: Sutton (1996), Sutton & Barto's book, Gymnasium's AcrobotEnv (book_or_nips="book"). ---
 GRAVITY = 9.8  # m/s^2, gravitational acceleration
@@ -119,16 +119,7 @@ def _check_states(states: np.ndarray, name: str = "states") -> np.ndarray:
 
 
 def _check_actions(actions: np.ndarray, batch: int, name: str = "actions") -> np.ndarray:
-    actions = np.asarray(actions, dtype=np.float64)
-    if actions.shape == (batch, 1):
-        actions = actions[:, 0]
-    if actions.shape != (batch,):
-        raise ValueError(
-            f"{name} must have shape ({batch},) or ({batch}, 1), one per episode; got {actions.shape}"
-        )
-    if not np.all(np.isfinite(actions)):
-        raise ValueError(f"{name} must be finite numbers; got {actions}")
-    return actions
+    return check_actions(actions, batch, 1, "one per episode, its sign the hip torque", name)
 
 
 def foot_height(states: np.ndarray) -> np.ndarray:

@@ -47,7 +47,7 @@ from __future__ import annotations
 import numpy as np
 from gymnasium import spaces
 
-from sims.episodes import BatchEnv, EpisodeBatch
+from sims.episodes import BatchEnv, EpisodeBatch, check_actions, check_states
 
 # --- Geometry. ---
 # m, lengths of the upper arm, forearm and hand: decreasing like a human arm's (or most robot arms'), so the
@@ -105,24 +105,13 @@ _TARGET = np.asarray(TARGET, dtype=np.float64)
 
 
 def _check_states(states: np.ndarray, name: str = "states") -> np.ndarray:
-    states = np.asarray(states, dtype=np.float64)
-    if states.ndim != 2 or states.shape[1] != STATE_SIZE:
-        raise ValueError(
-            f"{name} must have shape (batch, 5) holding (phi1, phi2, phi3, dx, dy); "
-            f"got shape {states.shape}. For a single state use states[None, :]."
-        )
-    return states
+    return check_states(states, STATE_SIZE, "(phi1, phi2, phi3, dx, dy)", name)
 
 
 def _check_actions(actions: np.ndarray, batch: int) -> np.ndarray:
-    actions = np.asarray(actions, dtype=np.float64)
-    if actions.shape != (batch, ACTION_SIZE):
-        raise ValueError(
-            f"actions must have shape ({batch}, 3), one torque per joint per episode; got {actions.shape}"
-        )
-    if not np.all(np.isfinite(actions)):
-        raise ValueError(f"actions must be finite torques (their sign turns the joint); got {actions}")
-    return actions
+    return check_actions(
+        actions, batch, ACTION_SIZE, "one torque per joint per episode; its sign turns the joint"
+    )
 
 
 def _check_joint_angles(joint_angles: np.ndarray) -> np.ndarray:

@@ -30,7 +30,7 @@ from __future__ import annotations
 import numpy as np
 from gymnasium import spaces
 
-from sims.episodes import BatchEnv, EpisodeBatch
+from sims.episodes import BatchEnv, EpisodeBatch, check_actions, check_states
 
 # --- Physics: Barto, Sutton & Anderson (1983), Sutton & Barto's pole.c, Gymnasium's CartPoleEnv. ---
 GRAVITY = 9.8  # m/s^2, gravitational acceleration
@@ -79,26 +79,11 @@ STATE_SIZE = 4  # (x, x_dot, theta, theta_dot)
 
 
 def _check_states(states: np.ndarray, name: str = "states") -> np.ndarray:
-    states = np.asarray(states, dtype=np.float64)
-    if states.ndim != 2 or states.shape[1] != STATE_SIZE:
-        raise ValueError(
-            f"{name} must have shape (batch, 4) holding (x, x_dot, theta, theta_dot); "
-            f"got shape {states.shape}. For a single state use states[None, :]."
-        )
-    return states
+    return check_states(states, STATE_SIZE, "(x, x_dot, theta, theta_dot)", name)
 
 
 def _check_forces(forces: np.ndarray, batch: int) -> np.ndarray:
-    forces = np.asarray(forces, dtype=np.float64)
-    if forces.shape == (batch, 1):
-        forces = forces[:, 0]
-    if forces.shape != (batch,):
-        raise ValueError(
-            f"forces must have shape ({batch},) or ({batch}, 1), one per episode; got {forces.shape}"
-        )
-    if not np.all(np.isfinite(forces)):
-        raise ValueError(f"forces must be finite numbers (newtons); got {forces}")
-    return forces
+    return check_actions(forces, batch, 1, "one force per episode, in newtons", "forces")
 
 
 def dynamics(states: np.ndarray, forces: np.ndarray) -> np.ndarray:

@@ -16,6 +16,34 @@ import gymnasium
 import numpy as np
 
 
+def check_states(states: np.ndarray, size: int, names: str, name: str = "states") -> np.ndarray:
+    """``states`` as a (B, size) float64 array, or a ValueError naming what the columns hold."""
+    states = np.asarray(states, dtype=np.float64)
+    if states.ndim != 2 or states.shape[1] != size:
+        raise ValueError(
+            f"{name} must have shape (batch, {size}) holding {names}; "
+            f"got shape {states.shape}. For a single state use states[None, :]."
+        )
+    return states
+
+
+def check_actions(actions: np.ndarray, batch: int, size: int, what: str, name: str = "actions") -> np.ndarray:
+    """``actions`` as finite float64, shape (B,) when ``size`` is 1 (from (B,) or (B, 1)), else (B, size)."""
+    actions = np.asarray(actions, dtype=np.float64)
+    if size == 1:
+        if actions.shape == (batch, 1):
+            actions = actions[:, 0]
+        if actions.shape != (batch,):
+            raise ValueError(
+                f"{name} must have shape ({batch},) or ({batch}, 1), {what}; got {actions.shape}"
+            )
+    elif actions.shape != (batch, size):
+        raise ValueError(f"{name} must have shape ({batch}, {size}), {what}; got {actions.shape}")
+    if not np.all(np.isfinite(actions)):
+        raise ValueError(f"{name} must be finite numbers ({what}); got {actions}")
+    return actions
+
+
 class EpisodeBatch:
     """A batch of independent episodes of one task.
 
@@ -55,13 +83,7 @@ class EpisodeBatch:
 
     # -- the shared bookkeeping ------------------------------------------------------------------------
     def check_states(self, states: np.ndarray, name: str = "states") -> np.ndarray:
-        states = np.asarray(states, dtype=np.float64)
-        if states.ndim != 2 or states.shape[1] != self.state_size:
-            raise ValueError(
-                f"{name} must have shape (batch, {self.state_size}) holding {self.state_names}; "
-                f"got shape {states.shape}. For a single state use states[None, :]."
-            )
-        return states
+        return check_states(states, self.state_size, self.state_names, name)
 
     @property
     def states(self) -> np.ndarray:

@@ -31,7 +31,7 @@ from __future__ import annotations
 import numpy as np
 from gymnasium import spaces
 
-from sims.episodes import BatchEnv, EpisodeBatch
+from sims.episodes import BatchEnv, EpisodeBatch, check_actions, check_states
 
 # --- Dynamics: Sutton & Barto (1998), Gymnasium's MountainCarEnv. Time is counted in steps, distance in
 #     the track's position units (the track runs from -1.2 to 0.6). ---
@@ -72,27 +72,11 @@ STATE_SIZE = 2  # (x, v)
 
 
 def _check_states(states: np.ndarray, name: str = "states") -> np.ndarray:
-    states = np.asarray(states, dtype=np.float64)
-    if states.ndim != 2 or states.shape[1] != STATE_SIZE:
-        raise ValueError(
-            f"{name} must have shape (batch, 2) holding (position, velocity); "
-            f"got shape {states.shape}. For a single state use states[None, :]."
-        )
-    return states
+    return check_states(states, STATE_SIZE, "(position, velocity)", name)
 
 
 def _check_actions(actions: np.ndarray, batch: int) -> np.ndarray:
-    actions = np.asarray(actions, dtype=np.float64)
-    if actions.shape == (batch, 1):
-        actions = actions[:, 0]
-    if actions.shape != (batch,):
-        raise ValueError(
-            f"actions must have shape ({batch},) or ({batch}, 1), one acceleration per episode; "
-            f"got {actions.shape}"
-        )
-    if not np.all(np.isfinite(actions)):
-        raise ValueError(f"actions must be finite numbers (accelerations -1 or +1); got {actions}")
-    return actions
+    return check_actions(actions, batch, 1, "one acceleration per episode, -1 or +1")
 
 
 def accelerations(actions: np.ndarray) -> np.ndarray:
