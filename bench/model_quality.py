@@ -95,9 +95,8 @@ def table(results: list[dict]) -> str:
     for r in results:
         per_dim = ", ".join(f"{v:.3f}" for v in r["one_step"])
         pairs = "; ".join(f"({m:.0f}, {e:.0f})" for m, e in r["pairs"])
-        lines.append(
-            f"| {r['task']} | {per_dim} | {r['return_error']:.2f} | {r['correlation']:.2f} | {pairs} |"
-        )
+        correlation = "undefined (m is constant)" if np.isnan(r["correlation"]) else f"{r['correlation']:.2f}"
+        lines.append(f"| {r['task']} | {per_dim} | {r['return_error']:.2f} | {correlation} | {pairs} |")
     return "\n".join(lines)
 
 

@@ -29,8 +29,9 @@ def main(argv: list[str] | None = None) -> int:
     started = time.monotonic()
     lines = [
         f"| task | algorithm | best return in {args.episodes} episodes, per seed {seeds} | mean of the per-seed "
-        "best | episode of the best, per seed | median ask [s] | median beta |",
-        "|---|---|---|---|---|---|---|",
+        "best | episode of the best, per seed | mean return of all episodes (the learning curve's level) "
+        "| median ask [s] | median beta |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for task in args.tasks.split(","):
         for algorithm in ("mboa", "boa"):
@@ -47,7 +48,8 @@ def main(argv: list[str] | None = None) -> int:
             beta = f"{np.median(betas):.2f}" if betas else "-"
             lines.append(
                 f"| {task} | {algorithm} | {', '.join(f'{b:.1f}' for b in bests)} | {np.mean(bests):.1f} | "
-                f"{', '.join(map(str, at))} | {np.median(asks):.3f} | {beta} |"
+                f"{', '.join(map(str, at))} | {np.mean([np.mean(r.returns) for r in records]):.1f} | "
+                f"{np.median(asks):.3f} | {beta} |"
             )
             print(lines[-1], flush=True)
     text = "\n".join(lines)
