@@ -8,6 +8,7 @@ thetas. The transports (http.py, zenoh_bridge.py) only parse, call this module a
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -70,15 +71,14 @@ class StudyState:
         return limit is not None and self.count("complete") >= limit
 
 
-def content_hash(value: float, trajectory: Trajectory | None) -> str:
+def content_hash(value: float, arrays: tuple[np.ndarray, ...] | None, terminated: bool | None) -> str:
     """A digest of a tell's content: a retried tell with the same content has the same digest."""
     digest = hashlib.sha256(np.float64(value).tobytes())
-    if trajectory is not None:
-        states, actions, rewards = trajectory.arrays()
-        for array in (states, actions, rewards):
+    if arrays is not None:
+        for array in arrays:
             digest.update(str(array.shape).encode())
             digest.update(np.ascontiguousarray(array, dtype="<f8").tobytes())
-        digest.update(b"T" if trajectory.terminated else b"F")
+        digest.update(b"T" if terminated else b"F")
     return digest.hexdigest()
 
 
@@ -304,9 +304,11 @@ class Studies:
         state = self.get(name)
         if not np.isfinite(value):
             raise InvalidRequest(f"return: must be a finite number, got {value}")
+        arrays = None if trajectory is None else trajectory.arrays()
+        terminated = None if trajectory is None else trajectory.terminated
         with state.lock:
             trial = self._trial(state, trial_id)
-            digest = content_hash(value, trajectory)
+            digest = content_hash(value, arrays, terminated)
             if trial.state == "complete":
                 if trial.content_hash == digest:
                     return trial, True
@@ -320,20 +322,21 @@ class Studies:
                     check_trajectory_fits(state.spec, trajectory)
                 except ValueError as error:
                     raise InvalidRequest(str(error)) from None
-            arrays = None if trajectory is None else trajectory.arrays()
             late = trial.state == "failed"
-            completed = TrialRecord(**{**trial.__dict__})
-            completed.state = "complete"
-            completed.value = float(value)
-            completed.completed_at = self.clock()
-            completed.length = None if arrays is None else len(arrays[2])
-            completed.terminated = None if trajectory is None else trajectory.terminated
-            completed.content_hash = digest
-            completed.lease_deadline = None
-            stored = None if arrays is None else StoredTrajectory(*arrays, trajectory.terminated)
+            completed = dataclasses.replace(
+                trial,
+                state="complete",
+                value=float(value),
+                completed_at=self.clock(),
+                length=None if arrays is None else len(arrays[2]),
+                terminated=terminated,
+                content_hash=digest,
+                lease_deadline=None,
+            )
+            stored = None if arrays is None else StoredTrajectory(*arrays, terminated)
             self.store.complete_trial(completed, stored)
             state.trials[trial_id] = completed
-            episode = None if arrays is None else EpisodeData(*arrays, trajectory.terminated)
+            episode = None if arrays is None else EpisodeData(*arrays, terminated)
             if late:
                 # A lease ran out but the episode finished after all: keep the data, and do not ask the
                 # same theta again if it is still waiting to be.
