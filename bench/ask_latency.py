@@ -19,6 +19,7 @@ import time
 
 import numpy as np
 
+from bench.results import write_result
 from client.policies import Policy
 from client.worker import run_episode
 from service.optimizer import Optimizer
@@ -95,12 +96,10 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(context)
     if args.write:
-        with open(args.write, "w") as out:
-            out.write(
-                "# MBOA ask latency on cart-pole\n\n"
-                f"Command: `python -m bench.ask_latency {' '.join(sys.argv[1:] if argv is None else argv)}`\n\n"
-                f"{text}\n\n{context}\n\nTarget (issue 2): median at most 1 s at 50 trials on this 2-core machine.\n"
-            )
+        target = "Target (issue 2): median at most 1 s at 50 trials on this 2-core machine."
+        write_result(
+            args.write, "MBOA ask latency on cart-pole", "bench.ask_latency", argv, text, context, target
+        )
     return 0
 
 

@@ -22,6 +22,7 @@ import time
 
 import numpy as np
 
+from bench.results import write_result
 from client.policies import Policy
 from client.schema import compile_model_features
 from client.worker import run_episode
@@ -117,12 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     print(text)
     print(context)
     if args.write:
-        with open(args.write, "w") as out:
-            command = " ".join(sys.argv[1:] if argv is None else argv)
-            out.write(
-                f"# Learned model quality per task\n\nCommand: `python -m bench.model_quality {command}`\n\n"
-                f"{text}\n\n{context}\n"
-            )
+        write_result(args.write, "Learned model quality per task", "bench.model_quality", argv, text, context)
     return 0
 
 

@@ -15,6 +15,7 @@ import time
 import numpy as np
 
 from bench.demo import run_in_process
+from bench.results import write_result
 from sims import tasks
 
 
@@ -57,12 +58,8 @@ def main(argv: list[str] | None = None) -> int:
     context = f"In-process studies (`mboa demo --workers 0`), the tasks' presets; wall {wall:.0f} s."
     print(context)
     if args.write:
-        command = " ".join(sys.argv[1:] if argv is None else argv)
-        with open(args.write, "w") as out:
-            out.write(
-                f"# Best return per task in a few episodes\n\nCommand: `python -m bench.task_returns {command}`\n\n"
-                f"{text}\n\n{context}\n"
-            )
+        title = "Best return per task in a few episodes"
+        write_result(args.write, title, "bench.task_returns", argv, text, context)
     return 0
 
 
