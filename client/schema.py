@@ -355,8 +355,9 @@ class Trial(_Strict):
     completed_at: float | None = None
     requeued_from: int | None = None
     beta: float | None = None
-    ask_seconds: float | None = None
-    source: str | None = None
+    ask_seconds: float | None = None  # the optimizer's compute time for this theta
+    prefetched: bool | None = None  # computed in the background after the last tell, before this ask
+    source: str | None = None  # "initial", "random", "requeued", "acquisition" or "user"
 
     @field_validator("theta")
     @classmethod

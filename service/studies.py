@@ -99,6 +99,7 @@ def trial_view(trial: TrialRecord) -> Trial:
         requeued_from=trial.requeued_from,
         beta=info.get("beta"),
         ask_seconds=info.get("seconds"),
+        prefetched=info.get("prefetched"),
         source=info.get("source"),
     )
 
