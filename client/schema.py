@@ -367,6 +367,14 @@ class Trial(_Strict):
         return theta
 
 
+class ErrorBody(BaseModel):
+    """Every error reply: ``detail`` says what was wrong (for 422, a list of {loc, msg, type}); ``code`` is
+    one of not_found, conflict, study_finished, too_large, invalid."""
+
+    detail: str | list[dict]
+    code: str
+
+
 class StudySummary(_Strict):
     name: str
     algorithm: str

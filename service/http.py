@@ -13,11 +13,13 @@ from contextlib import asynccontextmanager
 from fastapi import Body, FastAPI, Path, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from client.schema import (
     STUDY_NAME_PATTERN,
     AddTrialRequest,
     AskRequest,
+    ErrorBody,
     FailRequest,
     StudySpec,
     StudySummary,
@@ -37,6 +39,20 @@ from service.studies import (
 )
 
 MAX_BODY_BYTES = 64 * 1024 * 1024
+
+_ERRORS = {
+    400: "the body cannot be parsed at all (code `bad_request`)",
+    404: "no such study or trial (code `not_found`)",
+    409: "contradicts the stored state (code `conflict`), or the study's max_trials is spent (`study_finished`)",
+    413: f"the body is over {MAX_BODY_BYTES} bytes (code `too_large`)",
+    422: "the body does not validate or does not fit the study (code `invalid`); nothing was changed",
+}
+
+
+def errors(*codes: int) -> dict:
+    """OpenAPI documentation of the error replies a route can give."""
+    return {code: {"model": ErrorBody, "description": _ERRORS[code]} for code in codes}
+
 
 StudyName = Path(pattern=STUDY_NAME_PATTERN, description="the study's name")
 TrialId = Path(ge=0, description="the trial's id")
@@ -114,6 +130,15 @@ def create_app(studies: Studies, lease_check_seconds: float = 1.0) -> FastAPI:
     async def conflict(request: Request, exc: Conflict):
         return error(409, "conflict", str(exc))
 
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException):
+        codes = {400: "bad_request", 404: "not_found", 405: "method_not_allowed", 413: "too_large"}
+        return JSONResponse(
+            {"detail": exc.detail, "code": codes.get(exc.status_code, "error")},
+            status_code=exc.status_code,
+            headers=getattr(exc, "headers", None),
+        )
+
     @app.exception_handler(RequestValidationError)
     async def unprocessable(request: Request, exc: RequestValidationError):
         # Field, reason and type only: echoing the input back could be large, or not JSON at all (NaN).
@@ -131,7 +156,13 @@ def create_app(studies: Studies, lease_check_seconds: float = 1.0) -> FastAPI:
     def healthz() -> dict:
         return {"status": "ok", "studies": len(studies.names())}
 
-    @app.post("/v1/studies", tags=["studies"], response_model=StudyView, status_code=201)
+    @app.post(
+        "/v1/studies",
+        tags=["studies"],
+        response_model=StudyView,
+        status_code=201,
+        responses=errors(400, 409, 413, 422),
+    )
     def create_study(spec: StudySpec):
         """Create a study; the same spec again returns the existing study (200), a different one is 409."""
         state, created = studies.create(spec)
@@ -144,18 +175,28 @@ def create_app(studies: Studies, lease_check_seconds: float = 1.0) -> FastAPI:
     def list_studies():
         return [studies.summary(name) for name in studies.names()]
 
-    @app.get("/v1/studies/{name}", tags=["studies"], response_model=StudyView)
+    @app.get("/v1/studies/{name}", tags=["studies"], response_model=StudyView, responses=errors(404, 422))
     def get_study(name: str = StudyName):
         return studies.view(name)
 
-    @app.post("/v1/studies/{name}/ask", tags=["trials"], response_model=Trial, response_model_by_alias=True)
+    @app.post(
+        "/v1/studies/{name}/ask",
+        tags=["trials"],
+        response_model=Trial,
+        response_model_by_alias=True,
+        responses=errors(400, 404, 409, 413, 422),
+    )
     def ask(name: str = StudyName, request: AskRequest | None = Body(default=None)):
         """A new running trial holding the next theta (expected improvement under the MBOA/BOA GP)."""
         request = request or AskRequest()
         return trial_view(studies.ask(name, request.worker_id, request.lease_seconds))
 
     @app.post(
-        "/v1/studies/{name}/trials", tags=["trials"], response_model=Trial, response_model_by_alias=True
+        "/v1/studies/{name}/trials",
+        tags=["trials"],
+        response_model=Trial,
+        response_model_by_alias=True,
+        responses=errors(400, 404, 409, 413, 422),
     )
     def add_trial(request: AddTrialRequest, name: str = StudyName):
         """A running trial with a theta of your choosing (a known controller, say), told like any other."""
@@ -166,6 +207,7 @@ def create_app(studies: Studies, lease_check_seconds: float = 1.0) -> FastAPI:
         tags=["trials"],
         response_model=Trial,
         response_model_by_alias=True,
+        responses=errors(400, 404, 409, 413, 422),
     )
     def tell(request: TellRequest, name: str = StudyName, trial_id: int = TrialId):
         """Complete a trial with its return and trajectory. Idempotent: the same content again is accepted
@@ -178,6 +220,7 @@ def create_app(studies: Studies, lease_check_seconds: float = 1.0) -> FastAPI:
         tags=["trials"],
         response_model=Trial,
         response_model_by_alias=True,
+        responses=errors(400, 404, 409, 413, 422),
     )
     def heartbeat(name: str = StudyName, trial_id: int = TrialId):
         """Extend a running trial's lease by its lease length."""
@@ -188,6 +231,7 @@ def create_app(studies: Studies, lease_check_seconds: float = 1.0) -> FastAPI:
         tags=["trials"],
         response_model=Trial,
         response_model_by_alias=True,
+        responses=errors(400, 404, 409, 413, 422),
     )
     def fail(
         name: str = StudyName, trial_id: int = TrialId, request: FailRequest | None = Body(default=None)
@@ -196,7 +240,11 @@ def create_app(studies: Studies, lease_check_seconds: float = 1.0) -> FastAPI:
         return trial_view(studies.fail(name, trial_id, (request or FailRequest()).reason))
 
     @app.get(
-        "/v1/studies/{name}/trials", tags=["trials"], response_model=list[Trial], response_model_by_alias=True
+        "/v1/studies/{name}/trials",
+        tags=["trials"],
+        response_model=list[Trial],
+        response_model_by_alias=True,
+        responses=errors(404, 422),
     )
     def list_trials(
         name: str = StudyName,
@@ -209,18 +257,30 @@ def create_app(studies: Studies, lease_check_seconds: float = 1.0) -> FastAPI:
         tags=["trials"],
         response_model=Trial,
         response_model_by_alias=True,
+        responses=errors(404, 422),
     )
     def get_trial(name: str = StudyName, trial_id: int = TrialId):
         return trial_view(studies.trial(name, trial_id))
 
-    @app.get("/v1/studies/{name}/trials/{trial_id}/trajectory", tags=["trials"], response_model=Trajectory)
+    @app.get(
+        "/v1/studies/{name}/trials/{trial_id}/trajectory",
+        tags=["trials"],
+        response_model=Trajectory,
+        responses=errors(404, 422),
+    )
     def get_trajectory(name: str = StudyName, trial_id: int = TrialId):
         stored = studies.trajectory(name, trial_id)
         if stored is None:
             raise TrialNotFound(f"trial {trial_id} of study {name!r} has no trajectory")
         return Trajectory.from_arrays(stored.states, stored.actions, stored.rewards, stored.terminated)
 
-    @app.get("/v1/studies/{name}/best", tags=["trials"], response_model=Trial, response_model_by_alias=True)
+    @app.get(
+        "/v1/studies/{name}/best",
+        tags=["trials"],
+        response_model=Trial,
+        response_model_by_alias=True,
+        responses=errors(404, 422),
+    )
     def best(name: str = StudyName):
         """The complete trial with the highest return (404 while none is complete)."""
         trial = studies.best(name)
