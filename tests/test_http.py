@@ -281,3 +281,54 @@ def test_openapi_and_docs_are_served(server):
     ]:
         assert path in schema["paths"], f"{path} missing from the OpenAPI document"
     assert httpx.get(f"{server.url}/docs").status_code == 200
+
+
+def test_openapi_documents_every_error_reply_with_its_body(server):
+    schema = httpx.get(f"{server.url}/openapi.json").json()
+    tell = schema["paths"]["/v1/studies/{name}/trials/{trial_id}/tell"]["post"]["responses"]
+    for status in ("400", "404", "409", "413", "422"):
+        assert status in tell, f"the tell route does not document {status}"
+        assert tell[status]["content"]["application/json"]["schema"]["$ref"].endswith("/ErrorBody")
+    reply = httpx.get(f"{server.url}/no/such/route")
+    assert reply.status_code == 404 and reply.json()["code"] == "not_found"
+
+
+def test_every_acknowledged_tell_survives_a_kill_of_the_server(server_factory):
+    """Four workers tell concurrently and the server is SIGKILLed while they do: every tell that was
+    answered is in the restarted server with its return, and nothing that was not sent is."""
+    first = server_factory()
+    spec = small_spec(algorithm="boa")
+    with Client(first.url) as client:
+        study = client.create_study(spec)
+        trials = [study.ask(worker_id=f"w{k % 4}") for k in range(80)]
+    acknowledged: dict[int, float] = {}
+    lock = threading.Lock()
+    half_done = threading.Event()
+
+    def tell(part: list) -> None:
+        with Client(first.url, retries=0) as own:
+            mine = own.get_study("pole")
+            for trial in part:
+                ret = float(np.sum(trial.theta))
+                try:
+                    mine.tell(trial, ret)
+                except httpx.HTTPError:
+                    return  # the server is gone
+                with lock:
+                    acknowledged[trial.id] = ret
+                    if len(acknowledged) >= 20:
+                        half_done.set()
+
+    threads = [threading.Thread(target=tell, args=(trials[k::4],)) for k in range(4)]
+    for t in threads:
+        t.start()
+    assert half_done.wait(60), "the tells did not get going"
+    first.kill()
+    for t in threads:
+        t.join()
+    assert len(acknowledged) >= 20
+    second = server_factory()
+    with Client(second.url) as client:
+        stored = {t.id: t.return_ for t in client.get_study("pole").trials(state="complete")}
+    assert {k: stored.get(k) for k in acknowledged} == acknowledged, "an acknowledged tell was lost"
+    assert len(stored) - len(acknowledged) <= 4, "more tells stored than were in flight"
