@@ -49,6 +49,10 @@ _ERRORS = {
 }
 
 
+# The reply of every route that answers with one trial.
+TRIAL_REPLY = {"tags": ["trials"], "response_model": Trial, "response_model_by_alias": True}
+
+
 def errors(*codes: int) -> dict:
     """OpenAPI documentation of the error replies a route can give."""
     return {code: {"model": ErrorBody, "description": _ERRORS[code]} for code in codes}
@@ -181,9 +185,7 @@ def create_app(studies: Studies, lease_check_seconds: float = 1.0) -> FastAPI:
 
     @app.post(
         "/v1/studies/{name}/ask",
-        tags=["trials"],
-        response_model=Trial,
-        response_model_by_alias=True,
+        **TRIAL_REPLY,
         responses=errors(400, 404, 409, 413, 422),
     )
     def ask(name: str = StudyName, request: AskRequest | None = Body(default=None)):
@@ -193,9 +195,7 @@ def create_app(studies: Studies, lease_check_seconds: float = 1.0) -> FastAPI:
 
     @app.post(
         "/v1/studies/{name}/trials",
-        tags=["trials"],
-        response_model=Trial,
-        response_model_by_alias=True,
+        **TRIAL_REPLY,
         responses=errors(400, 404, 409, 413, 422),
     )
     def add_trial(request: AddTrialRequest, name: str = StudyName):
@@ -204,9 +204,7 @@ def create_app(studies: Studies, lease_check_seconds: float = 1.0) -> FastAPI:
 
     @app.post(
         "/v1/studies/{name}/trials/{trial_id}/tell",
-        tags=["trials"],
-        response_model=Trial,
-        response_model_by_alias=True,
+        **TRIAL_REPLY,
         responses=errors(400, 404, 409, 413, 422),
     )
     def tell(request: TellRequest, name: str = StudyName, trial_id: int = TrialId):
@@ -217,9 +215,7 @@ def create_app(studies: Studies, lease_check_seconds: float = 1.0) -> FastAPI:
 
     @app.post(
         "/v1/studies/{name}/trials/{trial_id}/heartbeat",
-        tags=["trials"],
-        response_model=Trial,
-        response_model_by_alias=True,
+        **TRIAL_REPLY,
         responses=errors(400, 404, 409, 413, 422),
     )
     def heartbeat(name: str = StudyName, trial_id: int = TrialId):
@@ -228,9 +224,7 @@ def create_app(studies: Studies, lease_check_seconds: float = 1.0) -> FastAPI:
 
     @app.post(
         "/v1/studies/{name}/trials/{trial_id}/fail",
-        tags=["trials"],
-        response_model=Trial,
-        response_model_by_alias=True,
+        **TRIAL_REPLY,
         responses=errors(400, 404, 409, 413, 422),
     )
     def fail(
@@ -254,9 +248,7 @@ def create_app(studies: Studies, lease_check_seconds: float = 1.0) -> FastAPI:
 
     @app.get(
         "/v1/studies/{name}/trials/{trial_id}",
-        tags=["trials"],
-        response_model=Trial,
-        response_model_by_alias=True,
+        **TRIAL_REPLY,
         responses=errors(404, 422),
     )
     def get_trial(name: str = StudyName, trial_id: int = TrialId):
@@ -276,9 +268,7 @@ def create_app(studies: Studies, lease_check_seconds: float = 1.0) -> FastAPI:
 
     @app.get(
         "/v1/studies/{name}/best",
-        tags=["trials"],
-        response_model=Trial,
-        response_model_by_alias=True,
+        **TRIAL_REPLY,
         responses=errors(404, 422),
     )
     def best(name: str = StudyName):
