@@ -16,6 +16,13 @@ from mboa.client.features import FeatureError, FeatureSet, validate_features
 
 STUDY_NAME_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,63}$"
 WORKER_ID_PATTERN = r"^[A-Za-z0-9_.:-]{1,128}$"
+# A client's id for one ask: random (uuid4().hex), since a repeated ask with it returns the trial's secret.
+REQUEST_ID_PATTERN = r"^[A-Za-z0-9_.:-]{16,128}$"
+# The shortest lease a trial may have: the server checks leases every second, and a worker heartbeats every
+# third of its lease, so a lease under 2 s would leave a live worker one second of slack or less.
+MIN_LEASE_SECONDS = 2.0
+# The most steps an episode of a study without a model section may have, unless its spec says otherwise.
+DEFAULT_MAX_EPISODE_STEPS = 10_000
 
 POLICY_SOURCES = ("s",)
 TRANSITION_SOURCES = ("s", "a")
@@ -195,12 +202,16 @@ class StudySpec(_Strict):
     acquisition: AcquisitionSpec = AcquisitionSpec()
     initial_design: InitialDesign = InitialDesign()
     max_trials: int | None = Field(default=None, ge=1, le=1_000_000)
+    # The longest episode a study without a model section accepts (with one, the model's horizon).
+    max_episode_steps: int | None = Field(default=None, ge=1, le=100_000)
     description: str = Field(default="", max_length=4096)
 
     @model_validator(mode="after")
     def _check(self) -> StudySpec:
         if self.algorithm == "mboa" and self.model is None:
             raise ValueError("model: an mboa study needs a model section (features, termination, horizon)")
+        if self.model is not None and self.max_episode_steps is not None:
+            raise ValueError("max_episode_steps: a study with a model section is bounded by model.horizon")
         if (
             self.gp.kernel == "se"
             and isinstance(self.gp.length_scale, tuple)
@@ -231,6 +242,13 @@ class StudySpec(_Strict):
     @property
     def n_params(self) -> int:
         return self.policy.n_params
+
+    @property
+    def episode_steps(self) -> int:
+        """The most steps a trajectory of this study may have: the model's horizon, or max_episode_steps."""
+        if self.model is not None:
+            return self.model.horizon
+        return self.max_episode_steps or DEFAULT_MAX_EPISODE_STEPS
 
 
 class Trajectory(_Strict):
@@ -264,11 +282,32 @@ class Trajectory(_Strict):
                 raise ValueError(f"trajectory.{field}: rows have different lengths {sorted(widths)}")
         return self
 
+    def __eq__(self, other: object) -> bool:  # by value, whether it holds lists or checked arrays
+        if not isinstance(other, Trajectory):
+            return NotImplemented
+        return self.terminated == other.terminated and all(
+            a.shape == b.shape and np.array_equal(a, b)
+            for a, b in zip(self.arrays(), other.arrays(), strict=True)
+        )
+
+    __hash__ = None
+
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(states, actions, rewards) as float64 arrays of shapes (T+1, S), (T, A), (T,)."""
         states = np.asarray(self.states, dtype=float)
-        actions = np.asarray(self.actions, dtype=float).reshape(len(self.actions), -1)
+        actions = np.asarray(self.actions, dtype=float).reshape(len(self.rewards), -1)
         return states, actions, np.asarray(self.rewards, dtype=float)
+
+    @classmethod
+    def from_checked_arrays(
+        cls, states: np.ndarray, actions: np.ndarray, rewards: np.ndarray, terminated: bool
+    ) -> Trajectory:
+        """A trajectory holding float64 arrays as they are, without validation: only for a decoder that has
+        checked everything ``_shapes`` and the finite-number rule check (``mboa.client.wire.decode_tell``).
+        ``arrays()`` returns them without a copy; it is never serialized."""
+        return cls.model_construct(
+            states=states, actions=actions, rewards=rewards, terminated=bool(terminated)
+        )
 
     @classmethod
     def from_arrays(cls, states, actions, rewards, terminated: bool) -> Trajectory:
@@ -284,17 +323,18 @@ class Trajectory(_Strict):
 def check_trajectory_fits(spec: StudySpec, trajectory: Trajectory) -> None:
     """Raise ValueError when a trajectory's shapes do not match the study (S, A, horizon)."""
     S, A = spec.policy.observation_size, spec.policy.action_size
-    if trajectory.states and len(trajectory.states[0]) != S:
+    if len(trajectory.states) and len(trajectory.states[0]) != S:
         raise ValueError(
             f"trajectory.states rows have {len(trajectory.states[0])} values; the study's states have {S}"
         )
-    if trajectory.actions and len(trajectory.actions[0]) != A:
+    if len(trajectory.actions) and len(trajectory.actions[0]) != A:
         raise ValueError(
             f"trajectory.actions rows have {len(trajectory.actions[0])} values; the study's actions have {A}"
         )
-    if spec.model is not None and len(trajectory.rewards) > spec.model.horizon:
+    if len(trajectory.rewards) > spec.episode_steps:
+        bound = "model.horizon" if spec.model is not None else "max_episode_steps"
         raise ValueError(
-            f"trajectory has {len(trajectory.rewards)} steps; the study's horizon is {spec.model.horizon}"
+            f"trajectory has {len(trajectory.rewards)} steps; the study's {bound} is {spec.episode_steps}"
         )
 
 
@@ -313,11 +353,22 @@ def compile_model_features(spec: StudySpec) -> tuple[FeatureSet, FeatureSet, Fea
 # Requests and replies of the service.
 
 TrialState = Literal["running", "complete", "failed", "abandoned"]
+SECRET_DESCRIPTION = "the trial's secret, from the reply to the ask that created it"
 
 
 class AskRequest(_Strict):
-    worker_id: str = Field(default="anonymous", pattern=WORKER_ID_PATTERN)
-    lease_seconds: Annotated[float, Field(gt=0, le=86_400, allow_inf_nan=False)] = 60.0
+    worker_id: str = Field(
+        default="anonymous", pattern=WORKER_ID_PATTERN, description="who runs the trial (its lease holder)"
+    )
+    lease_seconds: Annotated[float, Field(ge=MIN_LEASE_SECONDS, le=86_400, allow_inf_nan=False)] = Field(
+        default=60.0, description="how long the trial stays running without a heartbeat or a tell"
+    )
+    request_id: str | None = Field(
+        default=None,
+        pattern=REQUEST_ID_PATTERN,
+        description="a random id of this ask (e.g. a uuid4 in hex): the same id again returns the same trial, "
+        "so a lost reply can be asked again; keep it as secret as the trial's secret",
+    )
 
 
 class AddTrialRequest(AskRequest):
@@ -331,10 +382,16 @@ class TellRequest(_Strict):
 
     return_: FiniteFloat = Field(alias="return")
     trajectory: Trajectory | None = None
+    secret: str | None = Field(default=None, max_length=256, description=SECRET_DESCRIPTION)
+
+
+class HeartbeatRequest(_Strict):
+    secret: str | None = Field(default=None, max_length=256, description=SECRET_DESCRIPTION)
 
 
 class FailRequest(_Strict):
     reason: str = Field(default="", max_length=4096)
+    secret: str | None = Field(default=None, max_length=256, description=SECRET_DESCRIPTION)
 
 
 class Trial(_Strict):
@@ -358,6 +415,8 @@ class Trial(_Strict):
     ask_seconds: float | None = None  # the optimizer's compute time for this theta
     prefetched: bool | None = None  # computed in the background after the last tell, before this ask
     source: str | None = None  # "initial", "random", "requeued", "acquisition" or "user"
+    # Only in the reply to the ask (or add) that created the trial: what its tell, heartbeat and fail need.
+    secret: str | None = None
 
     @field_validator("theta")
     @classmethod
@@ -369,7 +428,8 @@ class Trial(_Strict):
 
 class ErrorBody(BaseModel):
     """Every error reply: ``detail`` says what was wrong (for 422, a list of {loc, msg, type}); ``code`` is
-    one of not_found, conflict, study_finished, too_large, invalid."""
+    one of bad_request, unauthorized, forbidden, not_found, conflict, study_finished, too_large,
+    unsupported_media_type, invalid, too_many_requests, internal."""
 
     detail: str | list[dict]
     code: str

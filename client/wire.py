@@ -15,7 +15,8 @@ A tell, and a stored trajectory, travel in a compact binary form instead::
     offset 4   4 bytes   H, the header's length in bytes (unsigned, little-endian, at most 4096)
     offset 8   H bytes   UTF-8 JSON header:
                          {"return": float | null, "dtype": "<f8", "terminated": bool | null,
-                          "shapes": {"states": [T + 1, S], "actions": [T, A], "rewards": [T]} | null}
+                          "shapes": {"states": [T + 1, S], "actions": [T, A], "rewards": [T]} | null,
+                          "secret": str (optional: the trial's secret, in a tell)}
     offset 8+H           states, actions, rewards: little-endian float64, row-major, nothing after them
 
 ``shapes`` (and ``terminated``) are null for a tell without a trajectory (a BOA study). Decoding is strict:
@@ -120,9 +121,11 @@ def decode_error(payload: bytes) -> tuple[int, str | None, Any] | None:
 
 
 # -- the binary trajectory codec ----------------------------------------------------------------------------
-def encode_tell(ret: float | None, trajectory: Trajectory | None) -> bytes:
-    """A tell (or a stored trajectory, with ``ret=None``) in the binary form."""
+def encode_tell(ret: float | None, trajectory: Trajectory | None, secret: str | None = None) -> bytes:
+    """A tell (or a stored trajectory, with ``ret=None``) in the binary form, with the trial's secret."""
     header: dict[str, Any] = {"return": ret, "dtype": DTYPE, "terminated": None, "shapes": None}
+    if secret is not None:
+        header["secret"] = secret
     arrays: tuple[np.ndarray, ...] = ()
     if trajectory is not None:
         arrays = trajectory.arrays()
@@ -153,9 +156,10 @@ def _shape(shapes: dict, field: str, ndim: int) -> tuple[int, ...]:
     return tuple(shape)
 
 
-def _decode(payload: bytes) -> tuple[float | None, Trajectory | None]:
-    payload = bytes(payload)
-    if len(payload) < 8 or payload[:4] != MAGIC:
+def read_header(payload: bytes) -> dict[str, Any]:
+    """The JSON header of a binary payload, read without touching the arrays after it (so that a server can
+    check the step count, ``header["shapes"]["rewards"][0]``, before it reads them); raises WireError."""
+    if len(payload) < 8 or bytes(payload[:4]) != MAGIC:
         raise WireError(400, f"not a binary MBOA payload: it must start with {MAGIC!r} and a header length")
     (header_length,) = struct.unpack_from("<I", payload, 4)
     if header_length > MAX_HEADER_BYTES:
@@ -163,16 +167,36 @@ def _decode(payload: bytes) -> tuple[float | None, Trajectory | None]:
     if len(payload) < 8 + header_length:
         raise WireError(400, f"truncated: the header needs {header_length} bytes, {len(payload) - 8} left")
     try:
-        header = json.loads(payload[8 : 8 + header_length], parse_constant=_reject_constant)
+        header = json.loads(bytes(payload[8 : 8 + header_length]), parse_constant=_reject_constant)
     except WireError:
         raise
     except ValueError as error:
         raise WireError(400, f"header is not JSON: {error}") from None
     if not isinstance(header, dict):
         raise WireError(400, "header must be a JSON object")
-    unknown = set(header) - {"return", "dtype", "terminated", "shapes"}
+    unknown = set(header) - {"return", "dtype", "terminated", "shapes", "secret"}
     if unknown:
         raise WireError(422, f"header: unknown fields {sorted(unknown)}")
+    secret = header.get("secret")
+    if secret is not None and (not isinstance(secret, str) or len(secret) > 256):
+        raise WireError(422, "header.secret must be a string of at most 256 characters")
+    header["_length"] = header_length
+    return header
+
+
+def header_steps(header: dict[str, Any]) -> int:
+    """The step count a header declares (0 without a trajectory); 0 too when the shapes are malformed, which
+    decoding then refuses."""
+    shapes = header.get("shapes")
+    rewards = shapes.get("rewards") if isinstance(shapes, dict) else None
+    if isinstance(rewards, list) and len(rewards) == 1 and isinstance(rewards[0], int):
+        return max(rewards[0], 0)
+    return 0
+
+
+def _decode(payload: bytes, trusted: bool = False) -> tuple[float | None, Trajectory | None, dict]:
+    header = read_header(payload)
+    header_length = header.pop("_length")
     if header.get("dtype") != DTYPE:
         raise WireError(422, f"header.dtype must be {DTYPE!r}, got {header.get('dtype')!r}")
     ret = header.get("return")
@@ -187,7 +211,7 @@ def _decode(payload: bytes) -> tuple[float | None, Trajectory | None]:
             raise WireError(400, f"{len(body)} bytes after a header without shapes")
         if header.get("terminated") is not None:
             raise WireError(422, "header.terminated is given without shapes")
-        return (None if ret is None else float(ret)), None
+        return (None if ret is None else float(ret)), None, header
     if not isinstance(shapes, dict) or set(shapes) != {"states", "actions", "rewards"}:
         raise WireError(422, "header.shapes must have exactly states, actions and rewards")
     states_shape = _shape(shapes, "states", 2)
@@ -225,24 +249,30 @@ def _decode(payload: bytes) -> tuple[float | None, Trajectory | None]:
             where = np.argwhere(bad)[0].tolist()
             raise WireError(422, f"trajectory.{field}{where}: must be finite, got {array[tuple(where)]}")
         arrays.append(array.astype(float))
-    try:
-        trajectory = Trajectory.from_arrays(*arrays, terminated)
-    except ValidationError as error:
-        raise WireError(422, f"trajectory: {error.errors()[0].get('msg', 'invalid')}") from None
-    return (None if ret is None else float(ret)), trajectory
+    if trusted:  # every check of Trajectory's validation is done above: keep the arrays as they are
+        trajectory = Trajectory.from_checked_arrays(*arrays, terminated)
+    else:
+        try:
+            trajectory = Trajectory.from_arrays(*arrays, terminated)
+        except ValidationError as error:
+            raise WireError(422, f"trajectory: {error.errors()[0].get('msg', 'invalid')}") from None
+    return (None if ret is None else float(ret)), trajectory, header
 
 
 def decode_tell(payload: bytes) -> TellRequest:
-    """The :class:`TellRequest` in a binary payload; raises :class:`WireError` for anything invalid."""
-    ret, trajectory = _decode(payload)
+    """The :class:`TellRequest` in a binary payload; raises :class:`WireError` for anything invalid.
+
+    Its trajectory holds the decoded float64 arrays themselves (``Trajectory.from_checked_arrays``), not
+    lists of Python floats: a tell of a long episode costs its 8 bytes a value once, not five times that."""
+    ret, trajectory, header = _decode(payload, trusted=True)
     if ret is None:
         raise WireError(422, "header.return: a tell needs the episode's return")
-    return TellRequest(return_=ret, trajectory=trajectory)
+    return TellRequest.model_construct(return_=ret, trajectory=trajectory, secret=header.get("secret"))
 
 
 def decode_trajectory(payload: bytes) -> Trajectory:
     """The :class:`Trajectory` in a binary payload (a stored trajectory's reply)."""
-    _, trajectory = _decode(payload)
+    _, trajectory, _ = _decode(payload)
     if trajectory is None:
         raise WireError(422, "the payload holds no trajectory")
     return trajectory

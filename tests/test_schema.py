@@ -12,6 +12,8 @@ from pydantic import ValidationError
 
 from mboa.client.policies import Policy
 from mboa.client.schema import (
+    DEFAULT_MAX_EPISODE_STEPS,
+    MIN_LEASE_SECONDS,
     AddTrialRequest,
     AskRequest,
     PolicySpec,
@@ -482,8 +484,19 @@ def test_check_trajectory_fits_rejects_wrong_widths(S, A, reason):
 def test_check_trajectory_fits_rejects_more_steps_than_the_horizon():
     spec = preset(model={**preset().model.model_dump(), "horizon": 5})
     check_trajectory_fits(spec, small_trajectory(T=5))
-    with pytest.raises(ValueError, match="trajectory has 6 steps; the study's horizon is 5"):
+    with pytest.raises(ValueError, match="trajectory has 6 steps; the study's model.horizon is 5"):
         check_trajectory_fits(spec, small_trajectory(T=6))
+
+
+def test_a_study_without_a_model_bounds_its_episodes_too():
+    boa = preset(algorithm="boa", model=None)
+    assert boa.episode_steps == DEFAULT_MAX_EPISODE_STEPS
+    short = preset(algorithm="boa", model=None, max_episode_steps=5)
+    check_trajectory_fits(short, small_trajectory(T=5))
+    with pytest.raises(ValueError, match="trajectory has 6 steps; the study's max_episode_steps is 5"):
+        check_trajectory_fits(short, small_trajectory(T=6))
+    with pytest.raises(ValidationError, match="bounded by model.horizon"):
+        preset(max_episode_steps=5)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -495,7 +508,7 @@ def test_tell_request_parses_return_by_its_alias():
     assert request.return_ == 1.0
     assert request.trajectory is None
     assert TellRequest.model_validate_json('{"return": 2.5}').return_ == 2.5
-    assert request.model_dump(by_alias=True) == {"return": 1.0, "trajectory": None}
+    assert request.model_dump(by_alias=True) == {"return": 1.0, "trajectory": None, "secret": None}
 
 
 def test_tell_request_carries_a_trajectory():
@@ -530,6 +543,12 @@ def test_ask_and_add_trial_requests_validate():
         AskRequest(worker_id="bad id with spaces")
     with pytest.raises(ValidationError, match="lease_seconds"):
         AskRequest(lease_seconds=0)
+    with pytest.raises(ValidationError, match="greater than or equal to 2"):
+        AskRequest(lease_seconds=MIN_LEASE_SECONDS - 0.1)
+    assert AskRequest(request_id="0123456789abcdef").request_id == "0123456789abcdef"
+    for guessable in ("1", "short-id", "x" * 129, "has space 0123456789"):
+        with pytest.raises(ValidationError, match="request_id"):
+            AskRequest(request_id=guessable)
     request = AddTrialRequest.model_validate({"theta": [0.5, -0.5], "worker_id": "w-1"})
     assert request.theta == [0.5, -0.5] and request.worker_id == "w-1"
     with pytest.raises(ValidationError, match="theta"):
