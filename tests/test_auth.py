@@ -344,3 +344,22 @@ def test_zenoh_endpoint_hosts():
     assert _endpoint_host("tcp/127.0.0.1:7447") == "127.0.0.1"
     assert _endpoint_host("tls/[::1]:7447#iface=lo") == "[::1]"
     assert _endpoint_host("quic/router.example:7447?x=1") == "router.example"
+
+
+def test_a_readable_file_of_plain_tokens_is_warned_about(tmp_path, caplog):
+    plain = tmp_path / "plain.json"
+    write(plain, {"tokens": [{"name": "r", "role": "read", "token": READER_TOKEN}]})
+    digests = tmp_path / "digests.json"
+    write(digests, {"tokens": [entry()]})
+    for path in (plain, digests):
+        path.chmod(0o644)
+    with caplog.at_level("WARNING", logger="mboa.service.auth"):
+        Authenticator.from_file(digests)
+        assert caplog.records == []
+        Authenticator.from_file(plain)
+    assert len(caplog.records) == 1 and "chmod 600" in caplog.records[0].getMessage()
+    assert READER_TOKEN not in caplog.text
+    plain.chmod(0o600)
+    caplog.clear()
+    Authenticator.from_file(plain)
+    assert caplog.records == []
