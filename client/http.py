@@ -25,6 +25,7 @@ from mboa.client.study import (
     Study,
     StudyFinishedError,
     raise_for_error,
+    token_from_environment,
 )
 
 __all__ = [
@@ -75,14 +76,23 @@ class HTTPTransport:
         At most this many retries of one request (None: as many as fit in ``retry_seconds``).
     retry_seconds
         How long one request keeps waiting for a server that cannot be reached.
+    token
+        The bearer token of a server with tokens configured (default: ``MBOA_TOKEN``, if set).
     """
 
     def __init__(
-        self, url: str, timeout: float = 120.0, retries: int | None = None, retry_seconds: float = 120.0
+        self,
+        url: str,
+        timeout: float = 120.0,
+        retries: int | None = None,
+        retry_seconds: float = 120.0,
+        token: str | None = None,
     ):
         self.endpoint = url.rstrip("/")
         self.timeout, self.retries, self.retry_seconds = timeout, retries, retry_seconds
-        self._http = httpx.Client(base_url=self.endpoint, timeout=timeout)
+        token = token_from_environment(token)
+        headers = {} if token is None else {"Authorization": f"Bearer {token}"}
+        self._http = httpx.Client(base_url=self.endpoint, timeout=timeout, headers=headers)
 
     def close(self) -> None:
         self._http.close()
@@ -150,14 +160,21 @@ class Client(ServiceClient):
     ----------
     url
         The server's base URL, e.g. ``http://127.0.0.1:8080``.
-    timeout, retries, retry_seconds
+    timeout, retries, retry_seconds, token
         As for :class:`HTTPTransport`.
     """
 
     def __init__(
-        self, url: str, timeout: float = 120.0, retries: int | None = None, retry_seconds: float = 120.0
+        self,
+        url: str,
+        timeout: float = 120.0,
+        retries: int | None = None,
+        retry_seconds: float = 120.0,
+        token: str | None = None,
     ):
-        super().__init__(HTTPTransport(url, timeout=timeout, retries=retries, retry_seconds=retry_seconds))
+        super().__init__(
+            HTTPTransport(url, timeout=timeout, retries=retries, retry_seconds=retry_seconds, token=token)
+        )
         self.url = self.transport.endpoint
 
     def __enter__(self) -> Client:

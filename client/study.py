@@ -7,17 +7,22 @@ picks the transport from the address.
 
 Both transports behave alike on failure: an error reply raises :class:`ServiceError` (or
 :class:`StudyFinishedError`) with the HTTP status; a server that cannot be reached is waited for, with a log
-line saying so, for up to ``retry_seconds``; requests that are safe to repeat (all but ``ask`` and
-``add_trial``: a tell is idempotent per trial) are retried when a connection is lost, the others raise
-:class:`ServiceUnavailableError` with ``may_have_arrived=True``; a reply that takes longer than ``timeout``
-raises :class:`ServiceTimeoutError`, which names the endpoint.
+line saying so, for up to ``retry_seconds``; every request is safe to repeat (a tell is idempotent per
+trial, and every ask and add carries a request id, so a repeated one returns the same trial) and is retried
+when a connection is lost; a reply that takes longer than ``timeout`` raises :class:`ServiceTimeoutError`,
+which names the endpoint.
+
+Trials have secrets: the reply to the ask that created a trial carries ``Trial.secret``, and its tell,
+heartbeat and fail need it; pass the ``Trial`` itself (or the id and ``secret=``).
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import re
 import time
+import uuid
 from collections.abc import Callable
 from typing import Any, Literal, NoReturn, Protocol
 
@@ -27,6 +32,7 @@ from mboa.client.schema import (
     AddTrialRequest,
     AskRequest,
     FailRequest,
+    HeartbeatRequest,
     StudySpec,
     StudySummary,
     StudyView,
@@ -51,8 +57,19 @@ Operation = Literal[
     "fail",
     "trajectory",
 ]
-# Operations that may not be repeated blindly: a second ask is a second trial.
-NOT_IDEMPOTENT = frozenset({"ask", "add"})
+# Operations that may not be repeated blindly. None: an ask or add carries a request id (a repeated one
+# returns the same trial) and everything else is idempotent.
+NOT_IDEMPOTENT: frozenset[str] = frozenset()
+
+
+def token_from_environment(token: str | None) -> str | None:
+    """The bearer token to send: ``token``, or else the ``MBOA_TOKEN`` environment variable, or None."""
+    return token if token is not None else (os.environ.get("MBOA_TOKEN") or None)
+
+
+def new_request_id() -> str:
+    """A random request id for one ask (a uuid4 in hex)."""
+    return uuid.uuid4().hex
 
 
 class ServiceError(Exception):
@@ -206,6 +223,10 @@ def _trial_id(trial: Trial | int) -> int:
     return trial if isinstance(trial, int) else trial.id
 
 
+def _secret(trial: Trial | int, secret: str | None) -> str | None:
+    return secret if secret is not None or isinstance(trial, int) else trial.secret
+
+
 class Study:
     """One study on the server: ``ask`` a trial, ``tell`` its result; the same over HTTP and Zenoh."""
 
@@ -215,32 +236,51 @@ class Study:
     def _request(self, operation: Operation, trial_id: int | None = None, body=None, **options) -> Any:
         return self.client.transport.request(operation, self.name, trial_id, body, **options)
 
-    def ask(self, worker_id: str = "anonymous", lease_seconds: float = 60.0) -> Trial:
-        """A new running trial with the next theta; raises StudyFinishedError when the budget is spent."""
-        body = AskRequest(worker_id=worker_id, lease_seconds=lease_seconds)
+    def ask(
+        self, worker_id: str = "anonymous", lease_seconds: float = 60.0, request_id: str | None = None
+    ) -> Trial:
+        """A new running trial with the next theta (its ``secret`` is what tell, heartbeat and fail need);
+        raises StudyFinishedError when the budget is spent. The ask carries ``request_id`` (a new random one
+        when None), so a retry after a lost reply gets the same trial."""
+        body = AskRequest(
+            worker_id=worker_id, lease_seconds=lease_seconds, request_id=request_id or new_request_id()
+        )
         return Trial.model_validate(self._request("ask", body=body))
 
-    def add_trial(self, theta, worker_id: str = "anonymous", lease_seconds: float = 60.0) -> Trial:
+    def add_trial(
+        self, theta, worker_id: str = "anonymous", lease_seconds: float = 60.0, request_id: str | None = None
+    ) -> Trial:
         """A running trial with a theta of your choosing, to be told like any other."""
         body = AddTrialRequest(
-            theta=[float(v) for v in theta], worker_id=worker_id, lease_seconds=lease_seconds
+            theta=[float(v) for v in theta],
+            worker_id=worker_id,
+            lease_seconds=lease_seconds,
+            request_id=request_id or new_request_id(),
         )
         return Trial.model_validate(self._request("add", body=body))
 
-    def tell(self, trial: Trial | int, ret: float, trajectory: Trajectory | dict | None = None) -> Trial:
+    def tell(
+        self,
+        trial: Trial | int,
+        ret: float,
+        trajectory: Trajectory | dict | None = None,
+        *,
+        secret: str | None = None,
+    ) -> Trial:
         """Complete a trial with its return and trajectory (safe to retry)."""
         if isinstance(trajectory, dict):
             trajectory = Trajectory.model_validate(trajectory)
-        body = TellRequest(return_=ret, trajectory=trajectory)
+        body = TellRequest(return_=ret, trajectory=trajectory, secret=_secret(trial, secret))
         return Trial.model_validate(self._request("tell", _trial_id(trial), body))
 
-    def heartbeat(self, trial: Trial | int) -> Trial:
+    def heartbeat(self, trial: Trial | int, *, secret: str | None = None) -> Trial:
         """Extend a running trial's lease by its lease length."""
-        return Trial.model_validate(self._request("heartbeat", _trial_id(trial)))
+        body = HeartbeatRequest(secret=_secret(trial, secret))
+        return Trial.model_validate(self._request("heartbeat", _trial_id(trial), body))
 
-    def fail(self, trial: Trial | int, reason: str = "") -> Trial:
+    def fail(self, trial: Trial | int, reason: str = "", *, secret: str | None = None) -> Trial:
         """Give a running trial up; its theta will be asked again."""
-        body = FailRequest(reason=reason[:4096])
+        body = FailRequest(reason=reason[:4096], secret=_secret(trial, secret))
         return Trial.model_validate(self._request("fail", _trial_id(trial), body))
 
     def trials(self, state: str | None = None) -> list[Trial]:
@@ -271,7 +311,8 @@ _ZENOH_ENDPOINT = re.compile(r"^[a-z][a-z0-9+-]*/\S+$")
 
 def connect(address: str, **options: Any) -> ServiceClient:
     """A client for the server at ``address``: HTTP for ``http://`` or ``https://`` URLs, Zenoh for an
-    endpoint such as ``tcp/127.0.0.1:7447``. ``options`` go to the client (``timeout``, ``retry_seconds``).
+    endpoint such as ``tcp/127.0.0.1:7447``. ``options`` go to the client (``token``, ``timeout``,
+    ``retry_seconds``); without ``token`` the ``MBOA_TOKEN`` environment variable is used, if set.
     """
     if address.startswith(("http://", "https://")):
         from mboa.client.http import Client

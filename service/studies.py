@@ -36,18 +36,31 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import hmac
 import json
 import logging
+import math
 import os
+import secrets
 import threading
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from mboa.client.schema import StudySpec, StudySummary, StudyView, Trajectory, Trial, check_trajectory_fits
+from mboa.client.schema import (
+    MIN_LEASE_SECONDS,
+    StudySpec,
+    StudySummary,
+    StudyView,
+    Trajectory,
+    Trial,
+    check_trajectory_fits,
+)
+from mboa.service.auth import Forbidden, Unauthorized
 from mboa.service.optimizer import Optimizer
 from mboa.service.optimizer.mboa import SAME_THETA_TOLERANCE, Suggestion
 from mboa.service.optimizer.models import EpisodeData
@@ -76,17 +89,105 @@ class InvalidRequest(ValueError):
     """The request is well formed but does not fit the study (HTTP 422)."""
 
 
+class TooLarge(ValueError):
+    """A request body over what the study can need (HTTP 413)."""
+
+
+class Overloaded(Exception):
+    """The study has as many asks queued (or trials running) as it may: ask again in ``retry_after`` seconds
+    (HTTP 429 with a Retry-After header)."""
+
+    def __init__(self, detail: str, retry_after: int):
+        super().__init__(detail)
+        self.retry_after = retry_after
+
+
 # What every transport refuses before parsing (HTTP 413, code too_large).
 MAX_REQUEST_BYTES = 64 * 1024 * 1024
 
-# The errors of this module as (status, code) in every transport's reply; most specific first.
+# The errors of this module (and of mboa.service.auth) as (status, code) in every transport's reply; most
+# specific first.
 REQUEST_ERRORS = (
+    (Unauthorized, 401, "unauthorized"),
+    (Forbidden, 403, "forbidden"),
     (StudyNotFound, 404, "not_found"),
     (TrialNotFound, 404, "not_found"),
     (StudyFinished, 409, "study_finished"),
     (Conflict, 409, "conflict"),
+    (TooLarge, 413, "too_large"),
     (InvalidRequest, 422, "invalid"),
+    (Overloaded, 429, "too_many_requests"),
 )
+
+
+@dataclass(frozen=True)
+class Limits:
+    """What one server lets its studies use; every limit refuses with a message that names it.
+
+    Parameters
+    ----------
+    max_studies
+        Studies one server holds (creating another is 422).
+    max_running_trials
+        Running trials per study (an ask over it is 429).
+    max_queued_asks
+        Asks of one study waiting for their trial (one more is 429 with Retry-After).
+    max_rollout_steps
+        An MBOA study's rollouts x horizon x acquisition budget: the model steps one ask may simulate, which
+        is what its time grows with (the presets need 0.4-2.4 million; checked at creation, 422).
+    max_rollout_bytes
+        The memory an MBOA ask's rollouts need at once: the common random numbers of eq. 11 (horizon x
+        rollouts x actions) and the states of the largest batch of thetas (checked at creation, 422).
+    """
+
+    max_studies: int = 1000
+    max_running_trials: int = 256
+    max_queued_asks: int = 64
+    max_rollout_steps: int = 25_000_000
+    max_rollout_bytes: int = 512 * 1024 * 1024
+
+
+def rollout_bytes(spec: StudySpec) -> int:
+    """The bytes an ask's rollouts hold at once (see ``Limits.max_rollout_bytes``): the policy noise of every
+    step and rollout, and per rollout of a batch of thetas its state, features and running return."""
+    if spec.model is None:
+        return 0
+    S, A = spec.policy.observation_size, spec.policy.action_size
+    model = spec.model
+    noise = model.horizon * model.rollouts * A * 8
+    width = S + A + len(model.transition_features) + len(model.reward_features) + 4
+    batch = min(spec.acquisition.budget, 2 * spec.n_params + 1 + 64)  # DIRECT's largest batch, about
+    return noise + batch * model.rollouts * width * 8 * 2
+
+
+def check_limits(spec: StudySpec, limits: Limits) -> None:
+    """Raise InvalidRequest when a study's asks would need more than ``limits`` allow."""
+    if spec.model is None:
+        return
+    model = spec.model
+    steps = model.rollouts * model.horizon * spec.acquisition.budget
+    if steps > limits.max_rollout_steps:
+        raise InvalidRequest(
+            f"model.rollouts x model.horizon x acquisition.budget = {model.rollouts} x {model.horizon} x "
+            f"{spec.acquisition.budget} = {steps} model steps per ask; this server allows at most "
+            f"{limits.max_rollout_steps} (fewer rollouts, a shorter horizon or a smaller budget)"
+        )
+    needed = rollout_bytes(spec)
+    if needed > limits.max_rollout_bytes:
+        raise InvalidRequest(
+            f"an ask of this study would hold {needed / 2**20:.0f} MiB of rollouts at once; this server "
+            f"allows at most {limits.max_rollout_bytes / 2**20:.0f} MiB (fewer rollouts or a shorter horizon)"
+        )
+
+
+def max_tell_bytes(spec: StudySpec) -> int:
+    """The largest JSON tell a study can need: its longest episode with every number at its longest (32 bytes
+    with separators and spaces) and every row's brackets, and 64 KiB for the rest; at most
+    ``MAX_REQUEST_BYTES``."""
+    T, S, A = spec.episode_steps, spec.policy.observation_size, spec.policy.action_size
+    numbers = (T + 1) * S + T * A + T
+    rows = 2 * T + 1
+    return min(MAX_REQUEST_BYTES, numbers * 32 + rows * 8 + 64 * 1024)
 
 
 def request_error(error: Exception) -> tuple[int, str, str] | None:
@@ -103,6 +204,7 @@ class PendingAsk:
 
     worker_id: str
     lease_seconds: float
+    request_id: str | None = None
     future: Future = field(default_factory=Future)
 
 
@@ -115,7 +217,9 @@ class StudyState:
     lock: threading.RLock = field(default_factory=threading.RLock)
     # Bumped by every change the optimizer sees; a suggestion computed ahead is valid for one version.
     version: int = 0
-    prefetch: tuple[int, int, Future, Optimizer] | None = None  # (version, trial id, future, snapshot)
+    # (version, trial id, future, snapshot, promoted): the suggestion computed ahead; ``promoted`` is set
+    # once an ask waits for it, which lets it run while other studies' asks compute.
+    prefetch: tuple[int, int, Future, Optimizer, threading.Event] | None = None
     # True while a batch of asks is computed: a suggestion computed ahead then would be for a state the
     # batch's commits are about to replace, so a tell meanwhile only asks for one (prefetch_wanted), which
     # is started when the batch is committed. Both guarded by ``lock``.
@@ -126,6 +230,15 @@ class StudyState:
     pending: list[PendingAsk] = field(default_factory=list)
     serving: bool = False
     queue_lock: threading.Lock = field(default_factory=threading.Lock)
+    # Request id -> trial id of every ask that carried one (rebuilt from the trials' info on start), and the
+    # future of an ask with a request id that is queued or computing. Both guarded by queue_lock.
+    requests: dict[str, int] = field(default_factory=dict)
+    asking: dict[str, Future] = field(default_factory=dict)
+    # Trial id -> how many tells and heartbeats of it have arrived and are not done: a lease never expires
+    # under one of them. Guarded by queue_lock.
+    arrivals: dict[int, int] = field(default_factory=dict)
+    # The last ask's compute seconds: what Retry-After is based on.
+    last_ask_seconds: float = 1.0
 
     def count(self, state: str) -> int:
         return sum(1 for t in self.trials.values() if t.state == state)
@@ -150,7 +263,26 @@ def content_hash(value: float, arrays: tuple[np.ndarray, ...] | None, terminated
     return digest.hexdigest()
 
 
-def trial_view(trial: TrialRecord) -> Trial:
+def new_secret() -> str:
+    """A trial's secret: 32 random bytes, URL-safe base64."""
+    return secrets.token_urlsafe(32)
+
+
+def check_secret(trial: TrialRecord, secret: str | None) -> None:
+    """Raise Forbidden unless ``secret`` is the trial's (compared in constant time). A trial stored before
+    trials had secrets has none, and takes any."""
+    expected = json.loads(trial.info_json).get("secret")
+    if expected is None:
+        return
+    if secret is None or not hmac.compare_digest(secret.encode(), expected.encode()):
+        raise Forbidden(
+            f"trial {trial.id}: {'no' if secret is None else 'a wrong'} secret; tell, heartbeat and fail "
+            "need the secret of the reply to the ask that created the trial"
+        )
+
+
+def trial_view(trial: TrialRecord, reveal_secret: bool = False) -> Trial:
+    """The reply for a trial; ``reveal_secret`` only in the reply to the ask (or add) that created it."""
     info = json.loads(trial.info_json)
     return Trial(
         id=trial.id,
@@ -169,6 +301,7 @@ def trial_view(trial: TrialRecord) -> Trial:
         ask_seconds=info.get("seconds"),
         prefetched=info.get("prefetched"),
         source=info.get("source"),
+        secret=info.get("secret") if reveal_secret else None,
     )
 
 
@@ -185,6 +318,8 @@ class Studies:
         Compute the next suggestion in the background after every tell.
     ask_threads
         Threads computing asks; one study's asks are served by one of them at a time, in batches.
+    limits
+        What studies may use (:class:`Limits`).
     """
 
     def __init__(
@@ -193,9 +328,15 @@ class Studies:
         clock: Callable[[], float] = time.time,
         prefetch: bool = True,
         ask_threads: int | None = None,
+        limits: Limits | None = None,
     ):
         self.store = store
         self.clock = clock
+        self.limits = limits or Limits()
+        # Asks computing now, in every study: a suggestion computed ahead (which no ask waits for yet) pauses
+        # at its next checkpoint while there is one, so one study's prefetch never delays another's ask.
+        self._asks_computing = 0
+        self._asks_done = threading.Condition()
         # After a tell, the next suggestion is computed in the background, so that the next ask (a robot
         # resetting, a worker starting its next episode) finds it ready. One thread: asks are CPU-bound.
         self._prefetcher = (
@@ -240,6 +381,9 @@ class Studies:
                     )
                 state.optimizer.observe(t.theta, t.value, episode)
             for t in records:
+                request_id = json.loads(t.info_json).get("request_id")
+                if request_id is not None:
+                    state.requests[request_id] = t.id
                 if t.state == "running":
                     state.optimizer.add_running(t.id, t.theta)
                 elif t.state in ("failed", "abandoned") and not t.requeued:
@@ -256,6 +400,12 @@ class Studies:
                 if existing.spec == spec:
                     return existing, False
                 raise Conflict(f"a study named {spec.name!r} exists with a different spec")
+            if len(self._studies) >= self.limits.max_studies:
+                raise InvalidRequest(
+                    f"this server holds {len(self._studies)} studies, its limit (max_studies); "
+                    "delete one or raise the limit"
+                )
+            check_limits(spec, self.limits)
             try:
                 self.store.claim_study(spec.name)
             except StudyHeld as held:
@@ -307,7 +457,13 @@ class Studies:
             raise TrialNotFound(f"study {state.spec.name!r} has no trial {trial_id}")
         return trial
 
-    def ask(self, name: str, worker_id: str = "anonymous", lease_seconds: float = 60.0) -> TrialRecord:
+    def ask(
+        self,
+        name: str,
+        worker_id: str = "anonymous",
+        lease_seconds: float = 60.0,
+        request_id: str | None = None,
+    ) -> TrialRecord:
         """Create a running trial with the optimizer's next theta, leased to ``worker_id``.
 
         Waits for the trial; asks arriving together are answered in one batch (see the module docstring).
@@ -319,28 +475,39 @@ class Studies:
         worker_id
             Who runs the trial (its lease and ``fail_worker`` refer to it).
         lease_seconds
-            How long the trial stays running without a heartbeat.
+            How long the trial stays running without a heartbeat (at least ``MIN_LEASE_SECONDS``).
+        request_id
+            The client's id of this ask: an ask with an id already asked with in this study returns that
+            trial (also while it is still being computed, and after a restart), so a lost reply can always be
+            asked again and leaves no orphan trial.
 
         Returns
         -------
         TrialRecord
-            The running trial, already in the store.
+            The running trial, already in the store; its info holds the trial's secret.
 
         Raises
         ------
-        StudyNotFound, StudyFinished
-            No such study; its ``max_trials`` has no room for another trial.
+        StudyNotFound, StudyFinished, Overloaded, InvalidRequest
+            No such study; its ``max_trials`` has no room for another trial; too many asks queued or trials
+            running; a lease under the minimum.
         """
-        return self.ask_future(name, worker_id, lease_seconds).result()
+        return self.ask_future(name, worker_id, lease_seconds, request_id).result()
 
-    def ask_future(self, name: str, worker_id: str = "anonymous", lease_seconds: float = 60.0) -> Future:
+    def ask_future(
+        self,
+        name: str,
+        worker_id: str = "anonymous",
+        lease_seconds: float = 60.0,
+        request_id: str | None = None,
+    ) -> Future:
         """Queue an ask and return at once: the future is set to its :class:`TrialRecord` (or error).
 
         Never waits for a lock or a computation, so an event loop can await it (``asyncio.wrap_future``).
 
         Parameters
         ----------
-        name, worker_id, lease_seconds
+        name, worker_id, lease_seconds, request_id
             As for :meth:`ask`.
 
         Returns
@@ -349,8 +516,21 @@ class Studies:
             Resolves to the running trial, or raises what :meth:`ask` would.
         """
         state = self.get(name)
-        pending = PendingAsk(worker_id, lease_seconds)
+        if not lease_seconds >= MIN_LEASE_SECONDS:
+            raise InvalidRequest(f"lease_seconds: at least {MIN_LEASE_SECONDS} s, got {lease_seconds}")
+        pending = PendingAsk(worker_id, lease_seconds, request_id)
         with state.queue_lock:
+            if request_id is not None:
+                earlier = self._earlier_ask(state, request_id)
+                if earlier is not None:
+                    return earlier
+            if len(state.pending) >= self.limits.max_queued_asks:
+                raise Overloaded(
+                    f"study {name!r} has {len(state.pending)} asks queued, its limit (max_queued_asks)",
+                    self._retry_after(state),
+                )
+            if request_id is not None:
+                state.asking[request_id] = pending.future
             state.pending.append(pending)
             start, state.serving = not state.serving, True
         if start:
@@ -359,6 +539,24 @@ class Studies:
             except RuntimeError as error:  # closed
                 self._fail_queue(state, error)
         return pending.future
+
+    def _earlier_ask(self, state: StudyState, request_id: str) -> Future | None:
+        """The answer of an ask with this request id (its future while it is queued or computing), or None.
+        Holds queue_lock."""
+        asking = state.asking.get(request_id)
+        if asking is not None:
+            return asking
+        trial_id = state.requests.get(request_id)
+        if trial_id is None:
+            return None
+        done: Future = Future()
+        done.set_result(state.trials[trial_id])
+        return done
+
+    @staticmethod
+    def _retry_after(state: StudyState) -> int:
+        """Seconds after which an ask refused for the queue's length is likely to find room."""
+        return max(1, math.ceil(state.last_ask_seconds * max(len(state.pending), 1) / 4))
 
     def _serve_queue(self, state: StudyState) -> None:
         """Serve the study's queued asks batch after batch, until the queue is empty."""
@@ -371,16 +569,12 @@ class Studies:
             try:
                 self._serve(state, batch)
             except BaseException as error:  # every ask of the batch is answered, whatever happens
-                for pending in batch:
-                    if not pending.future.done():
-                        pending.future.set_exception(error)
+                self._answer([(p, error) for p in batch if not p.future.done()], state)
 
     def _fail_queue(self, state: StudyState, error: BaseException) -> None:
         with state.queue_lock:
             batch, state.pending, state.serving = state.pending, [], False
-        for pending in batch:
-            if not pending.future.done():
-                pending.future.set_exception(error)
+        self._answer([(pending, error) for pending in batch if not pending.future.done()], state)
 
     def _serve(self, state: StudyState, batch: list[PendingAsk]) -> None:
         """One batch: reserve ids and snapshot under the lock, then compute each member outside it and commit
@@ -402,13 +596,23 @@ class Studies:
                     room = max(limit - state.count("complete") - state.count("running"), 0)
                     refused = [(pending, self._finished_error(state, room)) for pending in batch[room:]]
                     batch = batch[:room]
+                room = max(self.limits.max_running_trials - state.count("running"), 0)
+                refused += [(pending, self._running_error(state)) for pending in batch[room:]]
+                batch = batch[:room]
                 first_id = max(state.trials, default=-1) + 1
                 ids = list(range(first_id, first_id + len(batch)))
                 ahead = self._take_prefetch(state, first_id) if batch else None
                 snapshot = state.optimizer.snapshot() if ahead is None else ahead[1]
-            self._answer(refused)
+            self._answer(refused, state)
             if batch:
                 batch = self._compute_and_commit(state, batch, ids, snapshot, ahead)
+
+    def _running_error(self, state: StudyState) -> Overloaded:
+        return Overloaded(
+            f"study {state.spec.name!r} has {state.count('running')} trials running, its limit "
+            "(max_running_trials): tell or fail one first",
+            self._retry_after(state),
+        )
 
     def _compute_and_commit(
         self,
@@ -422,14 +626,16 @@ class Studies:
         that have to be computed again, on the study as it is now."""
         suggestions = self._suggestions(snapshot, ids, ahead)
         for position, pending in enumerate(batch):
-            suggestion, prefetched = next(suggestions)  # no lock held
+            with self._computing_ask():
+                suggestion, prefetched = next(suggestions)  # no lock held
+            state.last_ask_seconds = suggestion.info.seconds or state.last_ask_seconds
             with state.lock:
                 answer = self._commit(state, pending, suggestion, prefetched, (position, len(batch)))
                 if position == len(batch) - 1:
                     self._batch_committed(state)
             if answer is None:
                 return batch[position:]  # a trial was added meanwhile
-            self._answer([(pending, answer)])
+            self._answer([(pending, answer)], state)
             if isinstance(answer, BaseException):
                 return batch[position + 1 :]  # the store failed: the rest as if this ask had not been
         return []
@@ -450,8 +656,31 @@ class Studies:
         for suggestion in snapshot.iter_batch(ids):
             yield suggestion, False
 
+    @contextmanager
+    def _computing_ask(self) -> Iterator[None]:
+        """Count an ask's computation as running (see ``_yield_to_asks``)."""
+        with self._asks_done:
+            self._asks_computing += 1
+        try:
+            yield
+        finally:
+            with self._asks_done:
+                self._asks_computing -= 1
+                self._asks_done.notify_all()
+
+    def _yield_to_asks(self, promoted: threading.Event) -> None:
+        """A prefetch's checkpoint: wait while any ask computes, unless an ask now waits for this prefetch."""
+        with self._asks_done:
+            while self._asks_computing and not promoted.is_set() and not self._stop.is_set():
+                self._asks_done.wait(0.05)
+
     @staticmethod
-    def _answer(answers: list[tuple[PendingAsk, TrialRecord | BaseException]]) -> None:
+    def _answer(answers: list[tuple[PendingAsk, TrialRecord | BaseException]], state: StudyState) -> None:
+        """Set the asks' futures; a request id of an ask that failed may be asked with again."""
+        with state.queue_lock:
+            for pending, _ in answers:
+                if pending.request_id is not None and state.asking.get(pending.request_id) is pending.future:
+                    del state.asking[pending.request_id]
         for pending, answer in answers:
             if isinstance(answer, BaseException):
                 pending.future.set_exception(answer)
@@ -482,6 +711,9 @@ class Studies:
                 parent.requeued = False
             return error
         state.trials[trial.id] = trial
+        if pending.request_id is not None:
+            with state.queue_lock:
+                state.requests[pending.request_id] = trial.id
         state.optimizer.adopt(suggestion)
         state.version += 1
         return trial
@@ -518,6 +750,8 @@ class Studies:
             "predicted_sd": suggestion.info.predicted_sd,
             "model_mean": suggestion.info.model_mean,
             "lease_seconds": pending.lease_seconds,
+            "request_id": pending.request_id,
+            "secret": new_secret(),
         }
         trial = TrialRecord(
             study=state.spec.name,
@@ -537,10 +771,18 @@ class Studies:
         return trial, parent
 
     def add_trial(
-        self, name: str, theta: list[float], worker_id: str = "anonymous", lease_seconds: float = 60.0
+        self,
+        name: str,
+        theta: list[float],
+        worker_id: str = "anonymous",
+        lease_seconds: float = 60.0,
+        request_id: str | None = None,
     ) -> TrialRecord:
-        """A running trial with a theta the user chose (e.g. a hand-designed controller), told like any other."""
+        """A running trial with a theta the user chose (e.g. a hand-designed controller), told like any other.
+        A request id already used in this study returns that trial, as for :meth:`ask`."""
         state = self.get(name)
+        if not lease_seconds >= MIN_LEASE_SECONDS:
+            raise InvalidRequest(f"lease_seconds: at least {MIN_LEASE_SECONDS} s, got {lease_seconds}")
         theta = np.asarray(theta, dtype=float)
         if theta.shape != (state.spec.n_params,):
             raise InvalidRequest(
@@ -549,9 +791,14 @@ class Studies:
         if not np.all(np.isfinite(theta)) or np.abs(theta).max() > 1.0:
             raise InvalidRequest("theta must be finite and inside the search box [-1, 1]^d")
         with state.lock:
+            if request_id is not None and request_id in state.requests:
+                return state.trials[state.requests[request_id]]
             self._check_budget(state)
+            if state.count("running") >= self.limits.max_running_trials:
+                raise self._running_error(state)
             trial_id = max(state.trials, default=-1) + 1
             now = self.clock()
+            info = {"source": "user", "lease_seconds": lease_seconds, "request_id": request_id}
             trial = TrialRecord(
                 study=name,
                 id=trial_id,
@@ -560,18 +807,68 @@ class Studies:
                 created_at=now,
                 worker_id=worker_id,
                 lease_deadline=now + lease_seconds,
-                info_json=json.dumps({"source": "user", "lease_seconds": lease_seconds}),
+                info_json=json.dumps({**info, "secret": new_secret()}),
             )
             self.store.insert_trial(trial)
             state.optimizer.add_running(trial_id, theta)
             state.version += 1
             state.trials[trial_id] = trial
+            if request_id is not None:
+                with state.queue_lock:
+                    state.requests[request_id] = trial_id
             return trial
 
+    # -- requests of a trial's worker ---------------------------------------------------------------------
+    @contextmanager
+    def arrival(self, name: str, trial_id: int) -> Iterator[None]:
+        """While a tell or heartbeat of a trial is on its way through the server (its body parsed, the lock
+        waited for), the trial's lease does not expire: a transport enters this as soon as the request has
+        arrived. Unknown studies and trials are left to the call itself to refuse."""
+        state = self._studies.get(name)
+        if state is None:
+            yield
+            return
+        with state.queue_lock:
+            state.arrivals[trial_id] = state.arrivals.get(trial_id, 0) + 1
+        try:
+            yield
+        finally:
+            with state.queue_lock:
+                left = state.arrivals.pop(trial_id) - 1
+                if left:
+                    state.arrivals[trial_id] = left
+
+    def max_tell_bytes(self, name: str) -> int:
+        """The largest tell body this study can need (see :func:`max_tell_bytes`)."""
+        return max_tell_bytes(self.get(name).spec)
+
+    def check_tell_steps(self, name: str, steps: int) -> None:
+        """Refuse (InvalidRequest) a tell of more steps than the study's episodes have, before it is read."""
+        spec = self.get(name).spec
+        if steps > spec.episode_steps:
+            bound = "model.horizon" if spec.model is not None else "max_episode_steps"
+            raise InvalidRequest(f"trajectory has {steps} steps; the study's {bound} is {spec.episode_steps}")
+
     def tell(
-        self, name: str, trial_id: int, value: float, trajectory: Trajectory | None
+        self,
+        name: str,
+        trial_id: int,
+        value: float,
+        trajectory: Trajectory | None,
+        secret: str | None = None,
+        arrived: float | None = None,
     ) -> tuple[TrialRecord, bool]:
-        """Complete a trial; returns (trial, replayed). A retry with the same content is a replay."""
+        """Complete a trial; returns (trial, replayed). A retry with the same content is a replay.
+
+        ``secret`` is the trial's (Forbidden otherwise). A tell that arrives after its lease ran out (the
+        trial failed) is still taken: the episode's data is kept.
+        """
+        with self.arrival(name, trial_id):
+            return self._tell(name, trial_id, value, trajectory, secret)
+
+    def _tell(
+        self, name: str, trial_id: int, value: float, trajectory: Trajectory | None, secret: str | None
+    ) -> tuple[TrialRecord, bool]:
         state = self.get(name)
         if not np.isfinite(value):
             raise InvalidRequest(f"return: must be a finite number, got {value}")
@@ -579,6 +876,7 @@ class Studies:
         terminated = None if trajectory is None else trajectory.terminated
         with state.lock:
             trial = self._trial(state, trial_id)
+            check_secret(trial, secret)
             digest = content_hash(value, arrays, terminated)
             if trial.state == "complete":
                 if trial.content_hash == digest:
@@ -619,24 +917,37 @@ class Studies:
             self._start_prefetch(state)
             return completed, False
 
-    def heartbeat(self, name: str, trial_id: int, lease_seconds: float | None = None) -> TrialRecord:
-        """Extend a running trial's lease."""
-        state = self.get(name)
-        with state.lock:
-            trial = self._trial(state, trial_id)
-            if trial.state != "running":
-                raise Conflict(f"trial {trial_id} is {trial.state}, not running")
-            if lease_seconds is None:
-                lease_seconds = json.loads(trial.info_json).get("lease_seconds", 60.0)
-            trial.lease_deadline = self.clock() + lease_seconds
-            self.store.update_trial(trial)
-            return trial
+    def heartbeat(
+        self,
+        name: str,
+        trial_id: int,
+        secret: str | None = None,
+        lease_seconds: float | None = None,
+        arrived: float | None = None,
+    ) -> TrialRecord:
+        """Extend a running trial's lease to ``arrived`` (when the request arrived; default now) plus its
+        lease length. ``secret`` is the trial's (Forbidden otherwise)."""
+        with self.arrival(name, trial_id):
+            state = self.get(name)
+            with state.lock:
+                trial = self._trial(state, trial_id)
+                check_secret(trial, secret)
+                if trial.state != "running":
+                    raise Conflict(f"trial {trial_id} is {trial.state}, not running")
+                if lease_seconds is None:
+                    lease_seconds = json.loads(trial.info_json).get("lease_seconds", 60.0)
+                deadline = (self.clock() if arrived is None else arrived) + lease_seconds
+                trial.lease_deadline = max(trial.lease_deadline or deadline, deadline)
+                self.store.update_trial(trial)
+                return trial
 
-    def fail(self, name: str, trial_id: int, reason: str = "") -> TrialRecord:
-        """A worker gives a running trial up: it is abandoned and its theta asked again."""
+    def fail(self, name: str, trial_id: int, secret: str | None = None, reason: str = "") -> TrialRecord:
+        """A worker gives a running trial up: it is abandoned and its theta asked again. ``secret`` is the
+        trial's (Forbidden otherwise)."""
         state = self.get(name)
         with state.lock:
             trial = self._trial(state, trial_id)
+            check_secret(trial, secret)
             if trial.state == "abandoned":
                 return trial
             if trial.state != "running":
@@ -705,27 +1016,38 @@ class Studies:
             state.prefetch[2].cancel()  # computed for a state that is gone (if it has not started yet)
         trial_id = max(state.trials, default=-1) + 1
         snapshot = state.optimizer.snapshot()
+        promoted = threading.Event()
+        snapshot.checkpoint = lambda: self._yield_to_asks(promoted)
         future = self._prefetcher.submit(snapshot.ask, trial_id)
-        state.prefetch = (state.version, trial_id, future, snapshot)
+        state.prefetch = (state.version, trial_id, future, snapshot, promoted)
 
     @staticmethod
     def _take_prefetch(state: StudyState, trial_id: int) -> tuple[Future, Optimizer] | None:
         """The suggestion being computed ahead for exactly this state and trial id (future, snapshot), or
-        None; a suggestion computed for another state is dropped. Does not wait for it."""
+        None; a suggestion computed for another state is dropped, and so is one that has not started (it may
+        wait behind another study's paused prefetch: the ask computes it itself). Does not wait for it."""
         prefetch, state.prefetch = state.prefetch, None
         if prefetch is None:
             return None
-        version, prefetched_id, future, snapshot = prefetch
-        if version != state.version or prefetched_id != trial_id:
+        version, prefetched_id, future, snapshot, promoted = prefetch
+        if version != state.version or prefetched_id != trial_id or future.cancel():
             future.cancel()
             return None
+        promoted.set()  # an ask waits for it now: it no longer pauses for other asks
+        snapshot.checkpoint = lambda: None
         return future, snapshot
 
     def _expire(self, state: StudyState, now: float) -> list[TrialRecord]:
+        """Fail the running trials whose lease ran out, except those with a tell or heartbeat on its way."""
+        with state.queue_lock:
+            arriving = set(state.arrivals)
         expired = [
             t
             for t in state.trials.values()
-            if t.state == "running" and t.lease_deadline is not None and t.lease_deadline < now
+            if t.state == "running"
+            and t.lease_deadline is not None
+            and t.lease_deadline < now
+            and t.id not in arriving
         ]
         for trial in expired:
             self._end(state, trial, "failed", "lease expired")

@@ -4,6 +4,7 @@ of the service's tests over HTTP and over Zenoh: a quick cart-pole spec, an epis
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import sqlite3
@@ -35,6 +36,14 @@ def episode(spec, theta, seed: int = 0):
     return run_episode(
         CartPoleEnv(), Policy(spec.policy), np.asarray(theta), np.random.default_rng(seed), 1000
     )
+
+
+def secret_of(trial) -> str | None:
+    """The secret of a trial from the service (a ``TrialRecord``, as ``Studies`` returns it, or a ``Trial``
+    reply to an ask), which its tell, heartbeat and fail need."""
+    if hasattr(trial, "info_json"):
+        return json.loads(trial.info_json).get("secret")
+    return trial.secret
 
 
 def trajectory_rows(db_path, study: str) -> int:

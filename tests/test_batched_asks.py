@@ -29,6 +29,7 @@ from mboa.service.optimizer.mboa import ACQUISITION_REFINE_FRACTION, ModelMeanMe
 from mboa.service.store import open_store
 from mboa.service.studies import Studies, StudyFinished
 from mboa.sims.cartpole import CartPoleEnv, preset
+from tests.conftest import secret_of
 
 SPEC = preset(name="p", acquisition={"budget": 40})
 
@@ -50,7 +51,7 @@ def complete(studies: Studies, n: int) -> None:
     """n ask/tell cycles, one after another, episode k with seed k."""
     for k in range(n):
         trial = studies.ask("p")
-        studies.tell("p", trial.id, *episode(trial.theta, seed=k))
+        studies.tell("p", trial.id, *episode(trial.theta, seed=k), secret=secret_of(trial))
 
 
 def theta_bytes(trials) -> list[bytes]:
@@ -85,9 +86,10 @@ def asks_held(studies: Studies):
 
 @contextmanager
 def computation_held(studies: Studies):
-    """Inside, the one prefetch thread is busy: a suggestion computed ahead after a tell is not ready."""
+    """Inside, a suggestion computed ahead after a tell starts and then stops at its first checkpoint (where
+    it would pause for other studies' asks) until the gate is set: it is not ready."""
     gate = threading.Event()
-    studies._prefetcher.submit(gate.wait)
+    studies._yield_to_asks = lambda promoted: gate.wait()
     try:
         yield gate
     finally:
@@ -218,7 +220,7 @@ def test_concurrent_asks_from_threads_get_distinct_thetas_and_the_budget_holds(t
     studies.create(spec)
     for k in range(2):
         trial = studies.ask("b")
-        studies.tell("b", trial.id, *episode(trial.theta, seed=k))
+        studies.tell("b", trial.id, *episode(trial.theta, seed=k), secret=secret_of(trial))
     start = threading.Barrier(10)
 
     def ask(i: int):
@@ -265,17 +267,19 @@ def test_reads_heartbeats_tells_and_fails_do_not_wait_for_an_asks_computation(tm
     complete(studies, 3)
     r3, r4, r5 = (studies.ask("p", worker_id=f"r{k}") for k in (3, 4, 5))
     with computation_held(studies) as gate:
-        studies.tell("p", r3.id, *episode(r3.theta, seed=3))  # its next suggestion is computed ahead
+        studies.tell(
+            "p", r3.id, *episode(r3.theta, seed=3), secret=secret_of(r3)
+        )  # its next suggestion is computed ahead
         with asks_held(studies):
             futures = [studies.ask_future("p", worker_id=f"w{i}") for i in range(3)]
         wait_until_taken(studies)
         summary = studies.summary("p")
         assert (summary.n_trials, summary.n_complete, summary.n_running) == (6, 4, 2)
-        assert studies.heartbeat("p", r4.id).state == "running"
+        assert studies.heartbeat("p", r4.id, secret_of(r4)).state == "running"
         assert [t.id for t in studies.trials("p", "running")] == [r4.id, r5.id]
         assert studies.trial("p", r3.id).state == "complete" and studies.best("p") is not None
-        studies.tell("p", r4.id, *episode(r4.theta, seed=4))  # a tell during the batch
-        assert studies.fail("p", r5.id, "robot fell over").state == "abandoned"  # and a fail
+        studies.tell("p", r4.id, *episode(r4.theta, seed=4), secret=secret_of(r4))  # a tell during the batch
+        assert studies.fail("p", r5.id, secret_of(r5), "robot fell over").state == "abandoned"  # and a fail
         assert not any(f.done() for f in futures), "a call waited for the batch's computation"
         gate.set()
         trials = [f.result() for f in futures]
@@ -289,10 +293,10 @@ def test_reads_heartbeats_tells_and_fails_do_not_wait_for_an_asks_computation(tm
     reference = open_studies(tmp_path, "reference", prefetch=False)
     complete(reference, 3)
     q3, q4, q5 = (reference.ask("p") for _ in range(3))
-    reference.tell("p", q3.id, *episode(q3.theta, seed=3))
+    reference.tell("p", q3.id, *episode(q3.theta, seed=3), secret=secret_of(q3))
     expected = [reference.ask("p") for _ in range(3)]
-    reference.tell("p", q4.id, *episode(q4.theta, seed=4))
-    reference.fail("p", q5.id, "robot fell over")
+    reference.tell("p", q4.id, *episode(q4.theta, seed=4), secret=secret_of(q4))
+    reference.fail("p", q5.id, secret_of(q5), "robot fell over")
     assert theta_bytes(trials) == theta_bytes(expected)
     # Afterwards both go on alike: the theta failed during the batch first, then the next data version.
     for _ in range(2):
@@ -313,11 +317,11 @@ def test_a_tell_during_a_batch_computes_ahead_only_once_the_batch_is_committed(t
     complete(studies, 3)
     r3, r4 = studies.ask("p", worker_id="r3"), studies.ask("p", worker_id="r4")
     with computation_held(studies) as gate:
-        studies.tell("p", r3.id, *episode(r3.theta, seed=3))
+        studies.tell("p", r3.id, *episode(r3.theta, seed=3), secret=secret_of(r3))
         with asks_held(studies):
             futures = [studies.ask_future("p", worker_id=f"w{i}") for i in range(2)]
         wait_until_taken(studies)
-        studies.tell("p", r4.id, *episode(r4.theta, seed=4))  # during the batch
+        studies.tell("p", r4.id, *episode(r4.theta, seed=4), secret=secret_of(r4))  # during the batch
         state = studies.get("p")
         assert state.prefetch is None and state.prefetch_wanted, "nothing is computed ahead mid-batch"
         gate.set()
@@ -325,7 +329,7 @@ def test_a_tell_during_a_batch_computes_ahead_only_once_the_batch_is_committed(t
     state = studies.get("p")
     with state.lock:
         assert state.prefetch is not None, "the tell's suggestion is computed once the batch is committed"
-        version, trial_id, future, _ = state.prefetch
+        version, trial_id, future, *_ = state.prefetch
         assert (version, trial_id) == (state.version, max(t.id for t in trials) + 1)
     future.result()
     following = studies.ask("p", worker_id="next")
@@ -340,7 +344,7 @@ def test_a_trial_added_during_a_batch_makes_the_batch_compute_again_on_the_new_s
     r3 = studies.ask("p")
     user_theta = [0.1, -0.2, 0.3, -0.4]
     with computation_held(studies) as gate:
-        studies.tell("p", r3.id, *episode(r3.theta, seed=3))
+        studies.tell("p", r3.id, *episode(r3.theta, seed=3), secret=secret_of(r3))
         with asks_held(studies):
             futures = [studies.ask_future("p", worker_id=f"w{i}") for i in range(2)]
         wait_until_taken(studies)
@@ -355,7 +359,7 @@ def test_a_trial_added_during_a_batch_makes_the_batch_compute_again_on_the_new_s
     reference = open_studies(tmp_path, "reference", prefetch=False)
     complete(reference, 3)
     q3 = reference.ask("p")
-    reference.tell("p", q3.id, *episode(q3.theta, seed=3))
+    reference.tell("p", q3.id, *episode(q3.theta, seed=3), secret=secret_of(q3))
     reference.add_trial("p", user_theta)
     assert theta_bytes(trials) == theta_bytes([reference.ask("p"), reference.ask("p")])
     studies.close()
@@ -366,7 +370,7 @@ def test_a_store_failure_in_a_batch_answers_its_asks_with_the_error_and_changes_
     studies = open_studies(tmp_path, "s", ask_threads=1)
     complete(studies, 2)
     lost = studies.ask("p")
-    studies.fail("p", lost.id, "robot fell over")  # its theta is the next ask's
+    studies.fail("p", lost.id, secret_of(lost), "robot fell over")  # its theta is the next ask's
     before = {t.id: (t.state, t.requeued) for t in studies.trials("p")}
     with asks_held(studies):
         futures = [studies.ask_future("p") for _ in range(3)]
@@ -387,7 +391,7 @@ def send_ask(url: str, study: str, worker_id: str) -> socket.socket:
     connection = socket.create_connection((host, int(port)))
     body = json.dumps({"worker_id": worker_id}).encode()
     head = (
-        f"POST /v1/studies/{study}/ask HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/json\r\n"
+        f"POST /v1/studies/{study}/ask HTTP/1.1\r\nHost: {host}:{port}\r\nContent-Type: application/json\r\n"
         f"Content-Length: {len(body)}\r\nConnection: close\r\n\r\n"
     )
     connection.sendall(head.encode() + body)
@@ -419,17 +423,23 @@ def test_health_and_reads_answer_during_a_burst_of_48_http_asks(server):
     with httpx.Client(base_url=server.url, timeout=300) as client:
         assert client.post("/v1/studies", json=spec).status_code == 201
         for k in range(3):
-            trial = client.post("/v1/studies/burst/ask").json()
+            trial = client.post("/v1/studies/burst/ask", json={}).json()
             ret, trajectory = episode(trial["theta"], seed=k)
-            body = {"return": ret, "trajectory": trajectory.model_dump(mode="json")}
+            body = {
+                "return": ret,
+                "trajectory": trajectory.model_dump(mode="json"),
+                "secret": trial["secret"],
+            }
             assert client.post(f"/v1/studies/burst/trials/{trial['id']}/tell", json=body).status_code == 200
-        running = client.post("/v1/studies/burst/ask").json()
+        running = client.post("/v1/studies/burst/ask", json={}).json()
 
         asks = [send_ask(server.url, "burst", f"w{i}") for i in range(48)]
         reads = [
             client.get("/healthz"),
             client.get("/v1/studies/burst"),
-            client.post(f"/v1/studies/burst/trials/{running['id']}/heartbeat"),
+            client.post(
+                f"/v1/studies/burst/trials/{running['id']}/heartbeat", json={"secret": running["secret"]}
+            ),
             client.get("/v1/studies/burst/trials", params={"state": "complete"}),
             client.get(f"/v1/studies/burst/trials/{running['id']}"),
         ]

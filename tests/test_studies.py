@@ -21,6 +21,7 @@ from mboa.service.studies import (
     TrialNotFound,
 )
 from mboa.sims.cartpole import CartPoleEnv, preset
+from tests.conftest import secret_of
 
 
 class FakeClock:
@@ -153,7 +154,7 @@ def test_an_ask_tell_cycle(studies, clock):
 
     value, trajectory = episode(trial.theta)
     clock.advance(2.0)
-    done, replayed = studies.tell("p", trial.id, value, trajectory)
+    done, replayed = studies.tell("p", trial.id, value, trajectory, secret=secret_of(trial))
     assert replayed is False
     assert done.state == "complete" and done.value == value and done.completed_at == clock.now
     assert done.length == len(trajectory.rewards) and done.terminated is trajectory.terminated
@@ -176,11 +177,11 @@ def test_an_ask_tell_cycle(studies, clock):
 def test_a_retold_trial_with_the_same_content_is_a_replay_stored_once(studies, url):
     trial = studies.ask("p")
     value, trajectory = episode(trial.theta)
-    first, replayed = studies.tell("p", trial.id, value, trajectory)
+    first, replayed = studies.tell("p", trial.id, value, trajectory, secret=secret_of(trial))
     assert replayed is False
     snapshot = store_snapshot(studies.store)
     same = Trajectory.model_validate_json(trajectory.model_dump_json())
-    again, replayed = studies.tell("p", trial.id, value, same)
+    again, replayed = studies.tell("p", trial.id, value, same, secret=secret_of(trial))
     assert replayed is True and fields(again) == fields(first)
     assert store_snapshot(studies.store) == snapshot
     with sqlite3.connect(url.removeprefix("sqlite:///")) as db:
@@ -192,7 +193,7 @@ def test_a_retold_trial_with_the_same_content_is_a_replay_stored_once(studies, u
 def test_a_retold_trial_with_different_content_is_a_conflict_and_changes_nothing(studies, change):
     trial = studies.ask("p")
     value, trajectory = episode(trial.theta)
-    studies.tell("p", trial.id, value, trajectory)
+    studies.tell("p", trial.id, value, trajectory, secret=secret_of(trial))
     snapshot = store_snapshot(studies.store)
     data = trajectory.model_dump()
     if change == "value":
@@ -203,7 +204,7 @@ def test_a_retold_trial_with_different_content_is_a_conflict_and_changes_nothing
         data["terminated"] = not data["terminated"]
     other = None if change == "no trajectory" else Trajectory.model_validate(data)
     with pytest.raises(Conflict, match="already complete"):
-        studies.tell("p", trial.id, value, other)
+        studies.tell("p", trial.id, value, other, secret=secret_of(trial))
     assert store_snapshot(studies.store) == snapshot
     assert studies.get("p").optimizer.n_complete == 1
 
@@ -212,7 +213,7 @@ def test_an_mboa_tell_without_a_trajectory_is_invalid(studies):
     trial = studies.ask("p")
     snapshot = store_snapshot(studies.store)
     with pytest.raises(InvalidRequest, match="trajectory"):
-        studies.tell("p", trial.id, 12.0, None)
+        studies.tell("p", trial.id, 12.0, None, secret=secret_of(trial))
     assert studies.trial("p", trial.id).state == "running"
     assert store_snapshot(studies.store) == snapshot
 
@@ -221,10 +222,10 @@ def test_a_boa_tell_needs_no_trajectory(opened):
     studies = opened()
     studies.create(small_spec(name="b", algorithm="boa", model=None))
     trial = studies.ask("b")
-    done, replayed = studies.tell("b", trial.id, 3.0, None)
+    done, replayed = studies.tell("b", trial.id, 3.0, None, secret=secret_of(trial))
     assert replayed is False and done.state == "complete" and done.length is None and done.terminated is None
     assert studies.trajectory("b", trial.id) is None
-    assert studies.tell("b", trial.id, 3.0, None)[1] is True
+    assert studies.tell("b", trial.id, 3.0, None, secret=secret_of(trial))[1] is True
 
 
 def synthetic(T: int, S: int = 4, A: int = 1) -> Trajectory:
@@ -247,14 +248,14 @@ def test_a_trajectory_that_does_not_fit_is_invalid_and_changes_nothing(studies, 
     trial = studies.ask("p")
     snapshot = store_snapshot(studies.store)
     with pytest.raises(InvalidRequest, match=reason):
-        studies.tell("p", trial.id, 5.0, trajectory)
+        studies.tell("p", trial.id, 5.0, trajectory, secret=secret_of(trial))
     assert studies.trial("p", trial.id).state == "running"
     assert store_snapshot(studies.store) == snapshot
     assert studies.get("p").optimizer.n_complete == 0
     assert list(studies.get("p").optimizer.running) == [trial.id]
     # The trial can still be told properly afterwards.
     value, good = episode(trial.theta)
-    assert studies.tell("p", trial.id, value, good)[0].state == "complete"
+    assert studies.tell("p", trial.id, value, good, secret=secret_of(trial))[0].state == "complete"
 
 
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
@@ -269,7 +270,7 @@ def test_a_non_finite_return_is_invalid_and_changes_nothing(studies, opened, bad
     _, trajectory = episode(trial.theta)
     snapshot = store_snapshot(studies.store)
     with pytest.raises(InvalidRequest):
-        studies.tell("p", trial.id, bad, trajectory)
+        studies.tell("p", trial.id, bad, trajectory, secret=secret_of(trial))
     assert studies.trial("p", trial.id).state == "running"
     assert store_snapshot(studies.store) == snapshot
     studies.close()
@@ -279,9 +280,9 @@ def test_a_non_finite_return_is_invalid_and_changes_nothing(studies, opened, bad
 
 def test_a_tell_of_an_abandoned_trial_is_a_conflict(studies):
     trial = studies.ask("p")
-    studies.fail("p", trial.id, "robot fell over")
+    studies.fail("p", trial.id, secret_of(trial), "robot fell over")
     with pytest.raises(Conflict, match="abandoned"):
-        studies.tell("p", trial.id, *episode(trial.theta))
+        studies.tell("p", trial.id, *episode(trial.theta), secret=secret_of(trial))
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -323,18 +324,21 @@ def test_ask_expires_leases_itself(studies, clock):
 def test_a_heartbeat_extends_the_lease(studies, clock):
     trial = studies.ask("p", lease_seconds=10.0)
     clock.advance(8.0)
-    beaten = studies.heartbeat("p", trial.id)
+    beaten = studies.heartbeat("p", trial.id, secret_of(trial))
     assert beaten.lease_deadline == clock.now + 10.0
     assert studies.store.trials("p")[0].lease_deadline == clock.now + 10.0
     clock.advance(8.0)
     assert studies.expire_leases() == []
-    assert studies.heartbeat("p", trial.id, lease_seconds=100.0).lease_deadline == clock.now + 100.0
+    assert (
+        studies.heartbeat("p", trial.id, secret_of(trial), lease_seconds=100.0).lease_deadline
+        == clock.now + 100.0
+    )
     clock.advance(99.0)
     assert studies.expire_leases() == []
     clock.advance(2.0)
     assert [t.id for t in studies.expire_leases()] == [trial.id]
     with pytest.raises(Conflict, match="failed, not running"):
-        studies.heartbeat("p", trial.id)
+        studies.heartbeat("p", trial.id, secret_of(trial))
 
 
 def test_a_late_tell_of_a_failed_trial_is_accepted_and_its_theta_not_asked_again(studies, clock):
@@ -342,11 +346,11 @@ def test_a_late_tell_of_a_failed_trial_is_accepted_and_its_theta_not_asked_again
     clock.advance(11.0)
     assert [t.id for t in studies.expire_leases()] == [trial.id]
     value, trajectory = episode(trial.theta)
-    done, replayed = studies.tell("p", trial.id, value, trajectory)
+    done, replayed = studies.tell("p", trial.id, value, trajectory, secret=secret_of(trial))
     assert replayed is False and done.state == "complete" and done.value == value
     assert studies.store.trials("p")[0].state == "complete"
     assert studies.get("p").optimizer.n_complete == 1
-    assert studies.tell("p", trial.id, value, trajectory)[1] is True
+    assert studies.tell("p", trial.id, value, trajectory, secret=secret_of(trial))[1] is True
 
     following = studies.ask("p")
     assert following.requeued_from is None
@@ -360,28 +364,28 @@ def test_a_late_tell_after_the_theta_was_asked_again_keeps_both(studies, clock):
     again = studies.ask("p", lease_seconds=60.0)
     assert again.requeued_from == trial.id
     value, trajectory = episode(trial.theta)
-    assert studies.tell("p", trial.id, value, trajectory)[0].state == "complete"
+    assert studies.tell("p", trial.id, value, trajectory, secret=secret_of(trial))[0].state == "complete"
     assert studies.trial("p", again.id).state == "running"
     assert list(studies.get("p").optimizer.running) == [again.id]
     value, trajectory = episode(again.theta, seed=1)
-    assert studies.tell("p", again.id, value, trajectory)[0].state == "complete"
+    assert studies.tell("p", again.id, value, trajectory, secret=secret_of(again))[0].state == "complete"
     assert studies.summary("p").n_complete == 2
 
 
 def test_fail_abandons_the_trial_and_its_theta_is_asked_again(studies):
     trial = studies.ask("p", worker_id="w1")
-    failed = studies.fail("p", trial.id, "operator stopped the robot")
+    failed = studies.fail("p", trial.id, secret_of(trial), "operator stopped the robot")
     assert failed.state == "abandoned" and failed.lease_deadline is None
     stored = studies.store.trials("p")[0]
     assert stored.state == "abandoned"
     assert json.loads(stored.info_json)["end_reason"] == "operator stopped the robot"
-    assert studies.fail("p", trial.id).state == "abandoned"  # failing again is harmless
+    assert studies.fail("p", trial.id, secret_of(trial)).state == "abandoned"  # failing again is harmless
     again = studies.ask("p")
     assert again.requeued_from == trial.id and again.theta.tobytes() == trial.theta.tobytes()
     assert studies.store.trials("p")[0].requeued is True
-    studies.tell("p", again.id, *episode(again.theta))
+    studies.tell("p", again.id, *episode(again.theta), secret=secret_of(again))
     with pytest.raises(Conflict, match="complete, not running"):
-        studies.fail("p", again.id)
+        studies.fail("p", again.id, secret_of(again))
 
 
 def test_fail_worker_fails_only_that_workers_running_trials(studies):
@@ -389,7 +393,7 @@ def test_fail_worker_fails_only_that_workers_running_trials(studies):
     b = studies.ask("p", worker_id="w2")
     c = studies.ask("p", worker_id="w1")
     d = studies.ask("p", worker_id="w1")
-    studies.tell("p", d.id, *episode(d.theta))
+    studies.tell("p", d.id, *episode(d.theta), secret=secret_of(d))
     held = studies.fail_worker("p", "w1")
     assert sorted(t.id for t in held) == [a.id, c.id]
     states = {t.id: t.state for t in studies.store.trials("p")}
@@ -410,9 +414,9 @@ def test_a_rebuilt_studies_has_the_same_state_and_goes_on(opened, clock):
     studies = opened()
     studies.create(SPEC)
     t0 = studies.ask("p", worker_id="w0", lease_seconds=100.0)
-    studies.tell("p", t0.id, *episode(t0.theta, seed=0, steps=40))
+    studies.tell("p", t0.id, *episode(t0.theta, seed=0, steps=40), secret=secret_of(t0))
     t1 = studies.add_trial("p", [0.1, 0.2, 0.9, 0.4], worker_id="w1")
-    studies.tell("p", t1.id, *episode(t1.theta, seed=1, steps=40))
+    studies.tell("p", t1.id, *episode(t1.theta, seed=1, steps=40), secret=secret_of(t1))
     t2 = studies.add_trial("p", [0.0, 0.1, 0.5, 0.2], worker_id="w2", lease_seconds=1000.0)
     t3 = studies.add_trial("p", [0.3, -0.3, 0.3, -0.3], worker_id="w3", lease_seconds=5.0)
     t4 = studies.add_trial("p", [-0.4, 0.4, -0.4, 0.4], worker_id="w4", lease_seconds=5.0)
@@ -446,7 +450,7 @@ def test_a_rebuilt_studies_has_the_same_state_and_goes_on(opened, clock):
     assert t7.id == t6.id + 1 and t7.requeued_from is None
     assert json.loads(t7.info_json)["source"] == "acquisition"
     # The running trials of before the rebuild can still be told, and leases still run on the same clock.
-    done, replayed = rebuilt.tell("p", t2.id, *episode(t2.theta, seed=2, steps=40))
+    done, replayed = rebuilt.tell("p", t2.id, *episode(t2.theta, seed=2, steps=40), secret=secret_of(t2))
     assert done.state == "complete" and replayed is False
     clock.advance(1001.0)
     assert sorted(t.id for t in rebuilt.expire_leases()) == [t5.id, t6.id, t7.id]
@@ -457,12 +461,12 @@ def test_a_rebuilt_completed_trial_is_still_replayable(opened):
     studies.create(SPEC)
     trial = studies.ask("p")
     value, trajectory = episode(trial.theta)
-    studies.tell("p", trial.id, value, trajectory)
+    studies.tell("p", trial.id, value, trajectory, secret=secret_of(trial))
     studies.close()
     rebuilt = opened()
-    assert rebuilt.tell("p", trial.id, value, trajectory)[1] is True
+    assert rebuilt.tell("p", trial.id, value, trajectory, secret=secret_of(trial))[1] is True
     with pytest.raises(Conflict):
-        rebuilt.tell("p", trial.id, value + 1.0, trajectory)
+        rebuilt.tell("p", trial.id, value + 1.0, trajectory, secret=secret_of(trial))
     assert len(rebuilt.store.trajectories("p")) == 1
 
 
@@ -475,7 +479,7 @@ def test_a_rebuilt_studies_asks_an_abandoned_trials_theta_again(opened):
     studies = opened()
     studies.create(SPEC)
     trial = studies.ask("p")
-    studies.fail("p", trial.id, "operator stopped the robot")
+    studies.fail("p", trial.id, secret_of(trial), "operator stopped the robot")
     studies.close()
     rebuilt = opened()
     again = rebuilt.ask("p")
@@ -496,12 +500,12 @@ def test_max_trials_finishes_the_study(opened):
     with pytest.raises(StudyFinished):
         studies.add_trial("p", [0.0, 0.0, 0.0, 0.0])
     assert issubclass(StudyFinished, Conflict)
-    studies.tell("p", a.id, *episode(a.theta))
-    studies.fail("p", b.id)
+    studies.tell("p", a.id, *episode(a.theta), secret=secret_of(a))
+    studies.fail("p", b.id, secret_of(b))
     c = studies.ask("p")  # a failed trial frees its place in the budget
     assert c.requeued_from == b.id
     assert studies.summary("p").finished is False
-    studies.tell("p", c.id, *episode(c.theta))
+    studies.tell("p", c.id, *episode(c.theta), secret=secret_of(c))
     assert studies.summary("p").finished is True
     n_stored = len(studies.store.trials("p"))
     with pytest.raises(StudyFinished):
@@ -540,7 +544,7 @@ def test_add_trial_creates_a_running_trial_told_like_any_other(studies, clock):
     assert [fields(t) for t in studies.store.trials("p")] == [fields(trial)]
     assert list(studies.get("p").optimizer.running) == [trial.id]
     value, trajectory = episode(trial.theta)
-    done, _ = studies.tell("p", trial.id, value, trajectory)
+    done, _ = studies.tell("p", trial.id, value, trajectory, secret=secret_of(trial))
     assert done.state == "complete" and studies.best("p").id == trial.id
     assert studies.ask("p").id == trial.id + 1
 
@@ -559,8 +563,8 @@ def test_the_ask_after_a_tell_takes_the_suggestion_computed_ahead_and_it_equals_
             assert json.loads(a.info_json)["prefetched"], f"ask {k} did not use the suggestion computed ahead"
         assert not json.loads(c.info_json)["prefetched"]
         ret, trajectory = episode(a.theta, seed=k)
-        ahead.tell("p", a.id, ret, trajectory)
-        cold.tell("p", c.id, ret, trajectory)
+        ahead.tell("p", a.id, ret, trajectory, secret=secret_of(a))
+        cold.tell("p", c.id, ret, trajectory, secret=secret_of(c))
     ahead.close()
     cold.close()
 
@@ -570,7 +574,7 @@ def test_a_suggestion_computed_ahead_is_not_used_once_the_state_has_changed(tmp_
     studies.create(SPEC)
     for k in range(2):
         trial = studies.ask("p")
-        studies.tell("p", trial.id, *episode(trial.theta, seed=k))
+        studies.tell("p", trial.id, *episode(trial.theta, seed=k), secret=secret_of(trial))
     extra = studies.add_trial("p", [0.1, 0.2, 0.3, 0.4])  # a new running trial after the tell
     trial = studies.ask("p")
     assert not json.loads(trial.info_json)["prefetched"], "a stale suggestion ignored the new running trial"

@@ -108,6 +108,10 @@ class Observation:
     episode: EpisodeData | None
 
 
+def _no_pause() -> None:
+    pass
+
+
 def episode_from(trajectory: Trajectory | EpisodeData | None) -> EpisodeData | None:
     if trajectory is None or isinstance(trajectory, EpisodeData):
         return trajectory
@@ -260,6 +264,10 @@ class Optimizer:
         self._requeued: list[tuple[int, np.ndarray]] = []
         self._next_key = 0
         self._data: DataVersion | None = None  # steps 1-4 of the current data version, once computed
+        # Called between the steps of an ask (before the model rollouts, before the GP fit and before each
+        # batch of DIRECT evaluations), where a caller may block to let more urgent work run first: the
+        # service pauses a suggestion computed ahead while another study's ask computes. No I/O here.
+        self.checkpoint: Callable[[], None] = _no_pause
 
     # -- state -------------------------------------------------------------------------------------------
     @property
@@ -440,8 +448,10 @@ class Optimizer:
         memo = self._model_mean_memo(rng, scale, timings)
         m_observed = None
         if memo is not None:
+            self.checkpoint()
             m_observed, _ = memo(X)
             timings["model_rollouts"] = memo.seconds
+        self.checkpoint()
         started = time.perf_counter()
         fit = self._fit_gp(X, y / scale, m_observed, scale, rng)
         posterior = GPPosterior(X, y / scale, m_observed, fit.hyperparameters, fit.beta)
@@ -482,6 +492,7 @@ class Optimizer:
 
         def minus_acquisition(on: GPPosterior, counted: bool = True) -> Callable[[np.ndarray], np.ndarray]:
             def evaluate(points: np.ndarray) -> np.ndarray:  # minus eq. 5-6
+                self.checkpoint()
                 m_points = None
                 if memo is not None:
                     m_points, n_hits = memo(points)
