@@ -28,11 +28,12 @@ import numpy as np
 SOURCES = ("s", "a", "s'", "ds")
 FUNCTIONS = ("id", "sin", "cos")
 
-_BASE = r"(s'|ds|s|a)\[(\d{1,4})\]"
+# [0-9], not \d (which takes any Unicode digit), and \Z, not $ (which takes a trailing newline).
+_BASE = r"(s'|ds|s|a)\[([0-9]{1,4})\]"
 _TERM = rf"(?:(sin|cos)\({_BASE}\)|{_BASE})"
-_TERM_RE = re.compile(rf"^{_TERM}$")
-_ABS_RE = re.compile(rf"^\|({_TERM})\|$")
-_PRODUCT_RE = re.compile(rf"^({_TERM})\*({_TERM})$")
+_TERM_RE = re.compile(rf"^{_TERM}\Z")
+_ABS_RE = re.compile(rf"^\|({_TERM})\|\Z")
+_PRODUCT_RE = re.compile(rf"^({_TERM})\*({_TERM})\Z")
 
 KIND_CONSTANT, KIND_TERM, KIND_ABS, KIND_PRODUCT = 0, 1, 2, 3
 

@@ -170,8 +170,8 @@ def read_header(payload: bytes) -> dict[str, Any]:
         header = json.loads(bytes(payload[8 : 8 + header_length]), parse_constant=_reject_constant)
     except WireError:
         raise
-    except ValueError as error:
-        raise WireError(400, f"header is not JSON: {error}") from None
+    except (ValueError, RecursionError) as error:  # RecursionError: nested deeper than json can read
+        raise WireError(400, f"header is not JSON: {type(error).__name__}: {error}") from None
     if not isinstance(header, dict):
         raise WireError(400, "header must be a JSON object")
     unknown = set(header) - {"return", "dtype", "terminated", "shapes", "secret"}
