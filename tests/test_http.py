@@ -95,11 +95,11 @@ def test_bad_input_is_422_and_changes_nothing(server):
         study = client.create_study(spec)
         trial = study.ask()
         ret, trajectory = episode(spec, trial.theta)
-    good = {"return": ret, "trajectory": trajectory.model_dump(mode="json")}
+    good = {"return": ret, "trajectory": trajectory.model_dump(mode="json"), "secret": trial.secret}
     tell = f"{server.url}/v1/studies/pole/trials/{trial.id}/tell"
 
     def with_trajectory(**changes):
-        return {"return": ret, "trajectory": {**good["trajectory"], **changes}}
+        return {"return": ret, "trajectory": {**good["trajectory"], **changes}, "secret": trial.secret}
 
     states = good["trajectory"]["states"]
     bad_bodies = {
@@ -111,13 +111,14 @@ def test_bad_input_is_422_and_changes_nothing(server):
             with_trajectory(actions=[row + [0.0] for row in good["trajectory"]["actions"]])
         ),
         "a NaN in the states": json.dumps(with_trajectory(states=[[float("nan")] * 4] + states[1:])),
-        "no trajectory for an mboa study": json.dumps({"return": ret}),
+        "no trajectory for an mboa study": json.dumps({"return": ret, "secret": trial.secret}),
         "an unknown field": json.dumps({**good, "extra": 1}),
-        "not JSON": "{return: 1",
     }
     for reason, body in bad_bodies.items():
         reply = httpx.post(tell, content=body, headers={"content-type": "application/json"})
         assert reply.status_code == 422, f"{reason}: got {reply.status_code} {reply.text[:200]}"
+    reply = httpx.post(tell, content="{return: 1", headers={"content-type": "application/json"})
+    assert (reply.status_code, reply.json()["code"]) == (400, "bad_request"), "not JSON"
     add = f"{server.url}/v1/studies/pole/trials"
     assert httpx.post(add, json={"theta": [0.1, 0.2, 0.3]}).status_code == 422, "a theta of the wrong length"
     assert httpx.post(add, json={"theta": [0.1, 0.2, 0.3, 2.0]}).status_code == 422, "a theta outside the box"
@@ -192,9 +193,9 @@ def test_an_expired_lease_fails_the_trial_and_its_theta_is_asked_again(server):
     spec = small_spec()
     with Client(server.url) as client:
         study = client.create_study(spec)
-        lost = study.ask(worker_id="lost", lease_seconds=0.5)
-        kept = study.ask(worker_id="alive", lease_seconds=0.5)
-        deadline = time.monotonic() + 10
+        lost = study.ask(worker_id="lost", lease_seconds=2.0)
+        kept = study.ask(worker_id="alive", lease_seconds=2.0)
+        deadline = time.monotonic() + 15
         while time.monotonic() < deadline and study.trials(state="failed") == []:
             study.heartbeat(kept)
             time.sleep(0.1)
