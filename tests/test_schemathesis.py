@@ -86,7 +86,7 @@ def test_schemathesis_finds_no_server_error_and_every_error_is_json(server_facto
         if target is not None and with_secret and target["secret"] and isinstance(case.body, dict):
             case.body["secret"] = target["secret"]  # a case on a trial it may complete or fail
         response = case.call(base_url=server.url, session=session, timeout=60)
-        statuses[response.status_code // 100 * 100] += 1
+        statuses[response.status_code] += 1
         problem = None
         if response.status_code >= 500:
             problem = f"{response.status_code}: {response.text[:300]}"
@@ -127,7 +127,10 @@ def test_schemathesis_finds_no_server_error_and_every_error_is_json(server_facto
     log = server.log_path.read_text()[-3000:] if problems else ""
     assert not problems, f"{len(problems)} of {cases} cases failed:\n" + "\n".join(problems[:20]) + "\n" + log
     assert cases >= 300, f"only {cases} cases ran: {dict(statuses)}"
-    assert statuses[400] > 0 and statuses[200] > 0, dict(statuses)
+    classes: Counter = Counter()
+    for status, n in statuses.items():
+        classes[status // 100 * 100] += n
+    assert classes[400] > 0 and classes[200] > 0, dict(statuses)
     assert server.process.poll() is None, "the server ended during the run"
     assert httpx.get(f"{server.url}/healthz", timeout=10).status_code == 200
     print(f"{cases} cases in {elapsed:.1f} s: {dict(sorted(statuses.items()))}")
