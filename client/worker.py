@@ -1,25 +1,46 @@
 """Rollout workers: run a policy in a Gymnasium-style environment and report whole episodes to a study.
 
 ``run_episode`` is the one place an episode is run (used by remote workers and by the in-process demo);
-``run_worker`` is the loop: ask, run, tell, with a heartbeat thread keeping the trial's lease alive. It
-goes on across a restart of the server: its requests wait for the server (saying so), and an ask whose
-reply was lost is asked again once any trial it may have created is failed.
+``run_worker`` is the loop: ask, run, tell, with a heartbeat thread keeping the trial's lease alive.
+
+A worker never dies of an outage of the server. Every ask carries a request id, the same in every attempt
+of it, so a repeated ask gets the trial the first one created (an ask whose reply was lost leaves no orphan).
+Every tell is written to the worker's spool (:mod:`mboa.client.spool`) before it is sent and deleted once
+the server acknowledged it; a worker started on the spool sends what an earlier one left there. A request
+the server does not answer is tried again with backoff (at most 1 s apart) until its deadline, the end of the
+trial's lease; past it the worker goes on waiting (at most 3 s apart), since a late tell is kept too. It
+says once that it waits, and what for, every ``REPORT_SECONDS`` while it does, and once when the server is
+back.
 """
 
 from __future__ import annotations
 
 import logging
+import random
 import threading
+import time
 import zlib
 from collections.abc import Callable
-from typing import Any, Protocol
+from pathlib import Path
+from typing import Any, Protocol, TypeVar
 
 import numpy as np
 
 from mboa.client.policies import Policy
 from mboa.client.schema import StudySpec, Trajectory, Trial
+from mboa.client.spool import Spool, SpooledTell
+from mboa.client.study import ServiceError, ServiceUnavailableError, StudyFinishedError, new_request_id
 
 log = logging.getLogger("mboa.worker")
+
+T = TypeVar("T")
+
+# Error replies that say the server is (re)starting, overloaded or failing for now, not that the request
+# is wrong: a request refused with one of these is sent again, like one that got no reply.
+TRANSIENT_STATUSES = frozenset({429, 500, 502, 503, 504})
+REPORT_SECONDS = 10.0  # how often a worker that waits says so again
+RETRY_BACKOFF_SECONDS = 1.0  # the longest pause between two attempts before the deadline
+WAIT_BACKOFF_SECONDS = 3.0  # and past it
 
 
 class Env(Protocol):
@@ -63,28 +84,143 @@ def run_episode(
     return float(np.sum(rewards)), trajectory
 
 
-class _Heartbeat:
-    """Extends a trial's lease every ``interval`` seconds until stopped."""
+class Patience:
+    """Sends one request until the server answers it, through any outage, saying what it waits for.
 
-    def __init__(self, beat: Callable[[], Any], interval: float):
-        self._beat, self._interval = beat, interval
+    Parameters
+    ----------
+    endpoint
+        Where the server is (for the log lines).
+    what
+        What the request does, for the log lines: "send the tell of trial 3 of study pole".
+    deadline
+        ``time.monotonic()`` by which it should have been answered (the end of the trial's lease): until
+        then attempts are at most ``RETRY_BACKOFF_SECONDS`` apart, afterwards ``WAIT_BACKOFF_SECONDS``.
+    past_deadline
+        Logged once when the deadline passes with the request still unanswered.
+    """
+
+    def __init__(
+        self,
+        endpoint: str,
+        what: str,
+        deadline: float | None = None,
+        past_deadline: str | None = None,
+        sleep: Callable[[float], Any] = time.sleep,
+    ):
+        self.endpoint, self.what, self.deadline, self.past_deadline = endpoint, what, deadline, past_deadline
+        self._sleep = sleep
+        self.waited = 0.0  # seconds this request waited for the server (0: answered at once)
+
+    def call(self, send: Callable[[], T]) -> T:
+        """``send()``'s answer; raises what ``send`` raises for anything but the server's absence."""
+        started: float | None = None
+        last_report = 0.0
+        reported_deadline = False
+        attempt = 0
+        while True:
+            try:
+                answer = send()
+            except ServiceUnavailableError as error:
+                reason = str(error)
+            except ServiceError as error:
+                if error.status not in TRANSIENT_STATUSES:
+                    raise
+                reason = str(error)
+            else:
+                if started is not None:
+                    self.waited = time.monotonic() - started
+                    log.warning(
+                        "the MBOA server at %s is back after %.1f s: done, %s",
+                        self.endpoint,
+                        self.waited,
+                        self.what,
+                    )
+                return answer
+            now = time.monotonic()
+            if started is None:
+                started = last_report = now
+                log.warning("waiting for the MBOA server at %s to %s (%s)", self.endpoint, self.what, reason)
+            elif now - last_report >= REPORT_SECONDS:
+                last_report = now
+                log.warning(
+                    "still waiting for the MBOA server at %s to %s, for %.0f s now (%s)",
+                    self.endpoint,
+                    self.what,
+                    now - started,
+                    reason,
+                )
+            late = self.deadline is not None and now >= self.deadline
+            if late and not reported_deadline and self.past_deadline:
+                log.warning("%s", self.past_deadline)
+            reported_deadline = reported_deadline or late
+            attempt += 1
+            longest = WAIT_BACKOFF_SECONDS if late else RETRY_BACKOFF_SECONDS
+            self._sleep(random.uniform(0.5, 1.0) * min(0.1 * 2 ** min(attempt, 10), longest))
+
+
+class _Heartbeat:
+    """Extends a trial's lease every ``interval`` seconds until stopped (at once too, with ``at_once``);
+    ``extended_at`` is the ``time.monotonic()`` of the last extension (or of the start)."""
+
+    def __init__(self, beat: Callable[[], Any], interval: float, trial_id: int, at_once: bool = False):
+        self._beat, self._interval, self._trial_id, self._at_once = beat, interval, trial_id, at_once
+        self.extended_at = time.monotonic()
+        self._failing = False
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True, name="mboa-heartbeat")
 
     def _run(self) -> None:
+        if self._at_once and not self._beat_once():
+            return
         while not self._stop.wait(self._interval):
-            try:
-                self._beat()
-            except Exception as error:  # a missed beat is not fatal; the lease may still hold
-                log.warning("heartbeat failed: %s", error)
+            if not self._beat_once():
+                return
+
+    def _beat_once(self) -> bool:
+        """One beat; False when there is no point in beating again (the trial is no longer running). The
+        first of a run of failed beats is logged (as a warning), the others only at debug level."""
+        sent = time.monotonic()
+        try:
+            self._beat()
+        except ServiceError as error:
+            if self._stop.is_set():
+                return False  # an answer that arrived after the tell: nothing to say
+            if error.status == 409:
+                log.warning(
+                    "trial %s is no longer running (%s); the episode goes on, and its tell will be kept "
+                    "as a late one",
+                    self._trial_id,
+                    error.detail,
+                )
+                return False
+            self._missed(error)
+        except Exception as error:  # a missed beat is not fatal; the lease may still hold
+            if not self._stop.is_set():
+                self._missed(error)
+        else:
+            self.extended_at = sent
+            self._failing = False
+        return True
+
+    def _missed(self, error: Exception) -> None:
+        log.log(
+            logging.DEBUG if self._failing else logging.WARNING,
+            "heartbeat of trial %s failed: %s",
+            self._trial_id,
+            error,
+        )
+        self._failing = True
 
     def __enter__(self) -> _Heartbeat:
         self._thread.start()
         return self
 
     def __exit__(self, *exc) -> None:
+        # A beat may be waiting for a server that is away: it is not waited for (the thread is a daemon and
+        # whatever it is told afterwards is ignored).
         self._stop.set()
-        self._thread.join()
+        self._thread.join(timeout=0.05)
 
 
 def run_worker(
@@ -96,36 +232,46 @@ def run_worker(
     seed: int = 0,
     lease_seconds: float = 60.0,
     on_episode: Callable[[Trial, float, Trajectory], None] | None = None,
+    spool: Spool | str | Path | None = None,
+    on_replayed: Callable[[Trial, SpooledTell], None] | None = None,
 ) -> list[Trial]:
     """Ask, run, tell until the study is finished or this worker has run ``episodes`` episodes.
 
     Parameters
     ----------
     study
-        A client ``Study`` (HTTP or Zenoh): ``ask``, ``tell``, ``heartbeat``, ``fail`` and ``spec``.
+        A client ``Study`` (HTTP or Zenoh): ``ask``, ``tell``, ``heartbeat``, ``fail`` and ``spec``. Its
+        client is best made with ``retries=0``: the worker does the waiting itself, and says what for.
     env
         A Gymnasium-style environment for the study's task.
-    """
-    from mboa.client.study import ServiceUnavailableError, StudyFinishedError
+    on_episode
+        Called with (trial as told, return, trajectory) once the server acknowledged an episode's tell.
+    spool
+        Where tells wait for their acknowledgement (a directory, or a :class:`Spool`); the tells an earlier
+        worker left there for this study are sent first (``on_replayed`` is called for each). None: they
+        wait in memory only, and are lost with the process.
 
+    Returns the trials this worker completed (not those sent from the spool). Raises what the server
+    refuses for good (a 4xx reply: a wrong spec, token or secret); never gives up on a server that is away.
+    """
     spec: StudySpec = study.spec
+    endpoint = study.client.endpoint
     policy = Policy(spec.policy)
     max_steps = spec.model.horizon if spec.model is not None else None
     rng = np.random.default_rng([seed, zlib.crc32(worker_id.encode())])
+    if isinstance(spool, str | Path):
+        spool = Spool(spool)
+    if spool is not None:
+        send_spooled(study, spool, on_replayed)
     told: list[Trial] = []
     while episodes is None or len(told) < episodes:
         try:
-            trial = study.ask(worker_id=worker_id, lease_seconds=lease_seconds)
+            trial, waited = _ask(study, endpoint, worker_id, lease_seconds)
         except StudyFinishedError:
             break
-        except ServiceUnavailableError as error:
-            if not error.may_have_arrived:
-                raise
-            log.warning("the reply to an ask was lost (%s); asking again", error)
-            fail_orphans(study, worker_id)
-            continue
+        beat = _Heartbeat(lambda t=trial: study.heartbeat(t), lease_seconds / 3, trial.id, at_once=waited)
         try:
-            with _Heartbeat(lambda t=trial: study.heartbeat(t), interval=lease_seconds / 3):
+            with beat:
                 ret, trajectory = run_episode(env, policy, np.asarray(trial.theta), rng, max_steps)
         except BaseException as error:
             try:
@@ -133,16 +279,107 @@ def run_worker(
             except Exception as failed:
                 log.warning("could not fail trial %s: %s", trial.id, failed)
             raise
-        told.append(study.tell(trial, ret, trajectory))
+        told.append(
+            _tell(study, endpoint, spool, worker_id, trial, ret, trajectory, beat.extended_at + lease_seconds)
+        )
         if on_episode is not None:
             on_episode(told[-1], ret, trajectory)
     return told
 
 
-def fail_orphans(study, worker_id: str) -> list[Trial]:
-    """Fail the running trials of ``worker_id``: an ask whose reply was lost may have created one, and this
-    worker, which runs one trial at a time and holds none now, will never tell it."""
-    orphans = [t for t in study.trials(state="running") if t.worker_id == worker_id]
-    for trial in orphans:
-        study.fail(trial, reason="the reply to its ask was lost")
-    return orphans
+def _ask(study, endpoint: str, worker_id: str, lease_seconds: float) -> tuple[Trial, bool]:
+    """A running trial for this worker, and whether the ask had to wait for the server."""
+    while True:
+        request_id = new_request_id()  # one per trial wanted: its repeats get the trial it created
+        patience = Patience(
+            endpoint,
+            f"answer an ask of worker {worker_id} on study {study.name}",
+            deadline=time.monotonic() + lease_seconds,
+        )
+        trial = patience.call(
+            lambda rid=request_id: study.ask(worker_id=worker_id, lease_seconds=lease_seconds, request_id=rid)
+        )
+        if trial.state == "running":
+            return trial, patience.waited > 0
+        # The ask had created this trial before the server went away, and its lease ran out meanwhile: it
+        # is failed (its theta will be asked again), and this worker needs a new one.
+        log.warning("trial %s of the repeated ask is %s; asking for another", trial.id, trial.state)
+
+
+def _tell(
+    study,
+    endpoint: str,
+    spool: Spool | None,
+    worker_id: str,
+    trial: Trial,
+    ret: float,
+    trajectory: Trajectory,
+    lease_end: float,
+) -> Trial:
+    """Spool the tell, send it until the server acknowledges it, and delete it from the spool."""
+    entry = (
+        None if spool is None else spool.put(study.name, trial.id, trial.secret, ret, trajectory, worker_id)
+    )
+    kept = f"in {entry.path}" if entry is not None else "in memory (no spool)"
+    patience = Patience(
+        endpoint,
+        f"send the tell of trial {trial.id} of study {study.name}",
+        deadline=lease_end,
+        past_deadline=f"the lease of trial {trial.id} of study {study.name} has run out; its tell is kept "
+        f"{kept} and will be sent when the server is back (a late tell is kept)",
+    )
+    try:
+        acknowledged = patience.call(lambda: study.tell(trial, ret, trajectory))
+    except ServiceError as error:
+        if entry is not None:
+            where = spool.reject(entry, str(error))
+            log.error("the server refused the tell of trial %s (%s); kept in %s", trial.id, error, where)
+        raise
+    except BaseException:
+        if entry is not None:
+            spool.release(entry)  # a later worker on this spool sends it
+        raise
+    if entry is not None:
+        spool.done(entry)
+    return acknowledged
+
+
+def send_spooled(
+    study, spool: Spool, on_replayed: Callable[[Trial, SpooledTell], None] | None = None
+) -> list[Trial]:
+    """Send the tells of ``study`` that an earlier worker left in ``spool`` (and no live one holds), each
+    until the server acknowledges it; one the server refuses is moved to ``rejected/`` and logged. Returns
+    the acknowledged trials."""
+    endpoint = study.client.endpoint
+    sent: list[Trial] = []
+    for entry in spool.pending(study.name):
+        patience = Patience(
+            endpoint, f"send the spooled tell of trial {entry.trial_id} of study {study.name}"
+        )
+        try:
+            acknowledged = patience.call(
+                lambda e=entry: study.tell(e.trial_id, e.ret, e.trajectory, secret=e.secret)
+            )
+        except ServiceError as error:
+            where = spool.reject(entry, str(error))
+            log.error(
+                "the server refused the spooled tell of trial %s (%s); moved to %s",
+                entry.trial_id,
+                error,
+                where,
+            )
+            continue
+        except BaseException:
+            spool.release(entry)
+            raise
+        spool.done(entry)
+        log.warning(
+            "sent the tell of trial %s of study %s from the spool %s",
+            entry.trial_id,
+            study.name,
+            spool.directory,
+        )
+        sent.append(acknowledged)
+        if on_replayed is not None:
+            on_replayed(acknowledged, entry)
+    return sent

@@ -9,6 +9,14 @@ prints one JSON line (worker, trial, return, length). ``--processes K`` runs K s
 processes, with worker ids ``{worker_id}-{k}`` and seeds ``seed + k``; the command fails when any of them
 does, and Ctrl-C or SIGTERM stops them all (their running trials are failed, so their thetas are asked
 again).
+
+The worker never dies of an outage of the server: it waits for it (one line on stderr when it starts
+waiting, saying what for, again every 10 s, and one when the server is back), and keeps every tell in its
+spool (``--spool DIR``, default ``$XDG_STATE_HOME/mboa/spool/{study}`` or
+``~/.local/state/mboa/spool/{study}``) until the server has acknowledged it; a worker started on a spool
+sends what an earlier one left there first. The server's token comes from ``--token-file PATH`` (a file
+holding the one token) or the ``MBOA_TOKEN`` environment variable; ``--zenoh-config FILE`` is a Zenoh JSON5
+configuration (user and password, TLS) for ``--zenoh``.
 """
 
 from __future__ import annotations
@@ -25,8 +33,10 @@ import time
 from pathlib import Path
 
 from mboa.client.schema import StudySpec
+from mboa.client.spool import Spool, default_directory
 from mboa.client.study import ServiceError, ServiceUnavailableError, connect
-from mboa.client.worker import run_worker
+from mboa.client.wire import is_study_name
+from mboa.client.worker import Patience, run_worker
 from mboa.sims import get_task, tasks
 
 
@@ -50,6 +60,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--create", action="store_true", help="with --task: create the study from the preset")
     parser.add_argument("--quiet", action="store_true", help="print nothing per episode")
+    parser.add_argument(
+        "--spool",
+        metavar="DIR",
+        default=None,
+        help="where tells wait until the server acknowledged them "
+        "(default $XDG_STATE_HOME/mboa/spool/STUDY, or ~/.local/state/mboa/spool/STUDY)",
+    )
+    parser.add_argument(
+        "--token-file",
+        metavar="PATH",
+        default=None,
+        help="a file holding the server's token for this worker (default: the MBOA_TOKEN variable)",
+    )
+    parser.add_argument(
+        "--zenoh-config",
+        metavar="FILE",
+        default=None,
+        help="a Zenoh JSON5 configuration for --zenoh (user and password, TLS certificates)",
+    )
 
 
 def _spec_from_file(path: str, name: str) -> StudySpec:
@@ -66,6 +95,30 @@ def _stop_on_sigterm(signum, frame) -> None:
     raise SystemExit(128 + signum)
 
 
+# Each request is sent once by the transport (no retries of its own): the worker loop
+# (mboa.client.worker.Patience) sends it again as long as it takes, and says what it waits for.
+
+
+def read_token_file(path: str) -> str:
+    """The token in a file: its first line that is neither empty nor a ``#`` comment."""
+    for line in Path(path).read_text().splitlines():
+        line = line.strip()
+        if line and not line.startswith("#"):
+            return line
+    raise ValueError(f"{path} holds no token")
+
+
+def _connect_options(args: argparse.Namespace) -> dict:
+    """The options of ``connect`` for this worker: its token, its Zenoh configuration, and no retries in the
+    transport (see ``Patience``)."""
+    options: dict = {"retries": 0}
+    if args.token_file:
+        options["token"] = read_token_file(args.token_file)  # else the client reads MBOA_TOKEN
+    if args.zenoh_config:
+        options["config_file"] = args.zenoh_config
+    return options
+
+
 def main(args: argparse.Namespace) -> int:
     worker_id = args.worker_id or _default_worker_id()
     if args.gym and not args.spec:
@@ -77,23 +130,40 @@ def main(args: argparse.Namespace) -> int:
     if args.processes > 1:
         return _run_processes(args, worker_id)
     signal.signal(signal.SIGTERM, _stop_on_sigterm)
+    if args.zenoh_config and not args.zenoh:
+        print("mboa worker: --zenoh-config is for --zenoh", file=sys.stderr)
+        return 2
+    if not is_study_name(args.study):
+        print(f"mboa worker: invalid study name {args.study!r}", file=sys.stderr)
+        return 2
+    address = args.http or args.zenoh
     try:
-        client = connect(args.http or args.zenoh)
-    except (ServiceUnavailableError, ValueError) as error:
+        options = _connect_options(args)
+        spool = Spool(args.spool or default_directory(args.study))
+        client = Patience(address, "open a session").call(lambda: connect(address, **options))
+    except (ValueError, OSError) as error:
         print(f"mboa worker: {error}", file=sys.stderr)
         return 2
     with client:
         try:
             if args.gym:
-                study = client.create_study(_spec_from_file(args.spec, args.study))
+                spec = _spec_from_file(args.spec, args.study)
+                study = Patience(address, f"create or load study {args.study}").call(
+                    lambda: client.create_study(spec)
+                )
             else:
                 try:
-                    study = client.get_study(args.study)
+                    study = Patience(address, f"load study {args.study}").call(
+                        lambda: client.get_study(args.study)
+                    )
                 except ServiceError as error:
                     if error.status != 404 or not args.create:
                         raise
-                    study = client.create_study(get_task(args.task).preset(name=args.study))
-        except (ServiceError, ServiceUnavailableError, ValueError, OSError) as error:
+                    preset = get_task(args.task).preset(name=args.study)
+                    study = Patience(address, f"create study {args.study}").call(
+                        lambda: client.create_study(preset)
+                    )
+        except (ServiceError, ValueError, OSError) as error:
             print(f"mboa worker: {error}", file=sys.stderr)
             return 2
         if args.gym:
@@ -113,6 +183,13 @@ def main(args: argparse.Namespace) -> int:
                 }
                 print(json.dumps(line), flush=True)
 
+        def replayed(trial, tell):
+            if not args.quiet:
+                line = {"worker": worker_id, "trial": trial.id, "return": tell.ret, "replayed": True}
+                if tell.trajectory is not None:
+                    line["length"] = len(tell.trajectory.rewards)
+                print(json.dumps(line), flush=True)
+
         try:
             run_worker(
                 study,
@@ -122,6 +199,8 @@ def main(args: argparse.Namespace) -> int:
                 seed=args.seed,
                 lease_seconds=args.lease_seconds,
                 on_episode=report,
+                spool=spool,
+                on_replayed=replayed,
             )
         except (ServiceError, ServiceUnavailableError) as error:
             print(f"mboa worker {worker_id}: {error}", file=sys.stderr)
@@ -143,6 +222,13 @@ def _child_command(args: argparse.Namespace, worker_id: str, k: int) -> list[str
     command += ["--worker-id", f"{worker_id}-{k}", "--seed", str(args.seed + k)]
     command += ["--lease-seconds", str(args.lease_seconds)]
     command += [flag for flag, on in (("--create", args.create), ("--quiet", args.quiet)) if on]
+    for flag, value in (
+        ("--spool", args.spool),
+        ("--token-file", args.token_file),
+        ("--zenoh-config", args.zenoh_config),
+    ):
+        if value:
+            command += [flag, value]
     return command
 
 
