@@ -22,10 +22,14 @@ they hold no study's data. The study list holds only the studies the token may r
 
 The tell reads its body itself, within the study's own limit (``Studies.max_tell_bytes``, 413 over it); a
 binary tell's step count is checked (``Studies.check_tell_steps``) as soon as its header is in, before its
-arrays are read. A body over ``LARGE_BODY_BYTES`` is parsed and validated in a worker thread, at most
-``PARSE_THREADS`` at once, so the event loop (and ``/healthz``) never waits on a parse, and only that many
-large bodies are ever being turned into objects (the step where memory grows several times the body's
-size). Bodies being received are read concurrently, so a slow sender never holds a parse slot.
+arrays are read. A body over ``INLINE_BODY_BYTES`` is parsed off the event loop, at most ``PARSE_WORKERS``
+at once, so that the event loop (and ``/healthz``) never waits on a parse: a binary tell in a worker thread
+(numpy, which lets the event loop run), a JSON tell in one of ``PARSE_WORKERS`` processes
+(:class:`TellParsers`). A JSON parse holds the interpreter's lock from start to end (pydantic's parser as
+much as ``json.loads``: measured, a 33 MB tell held the event loop for 0.48 s from a thread), and it is
+also where memory grows several times the body's size; in a process of its own it does neither to the
+server, which gets back float64 arrays. Bodies being received are read concurrently, so a slow sender
+holds no parse slot.
 
 Errors are JSON ``{"detail": ..., "code": ...}``: 400 ``bad_request`` for a body that is not JSON (or not
 MBW1) at all, 401/403 as above, 404 ``not_found`` for an unknown study or trial, 409 ``conflict`` (or
@@ -39,7 +43,10 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import multiprocessing
 import re
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from contextlib import asynccontextmanager
 from pathlib import Path as PathLib
 from typing import Any
@@ -90,10 +97,10 @@ log = logging.getLogger("mboa.http")
 MAX_CONTROL_BYTES = 4 * 1024 * 1024
 # The tell's outer bound, whatever the study (its own bound, Studies.max_tell_bytes, is checked in the route).
 MAX_TELL_BYTES = MAX_REQUEST_BYTES
-# Tell bodies over this are parsed in a worker thread, at most PARSE_THREADS at once; smaller ones (a BOA
-# tell, a short episode: well under a millisecond to parse) on the event loop.
-LARGE_BODY_BYTES = 64 * 1024
-PARSE_THREADS = 2
+# Tell bodies up to this are parsed on the event loop (a BOA tell, a 1000-step cart-pole episode: a few
+# milliseconds at most); longer ones off it, at most PARSE_WORKERS at once.
+INLINE_BODY_BYTES = 256 * 1024
+PARSE_WORKERS = 2
 
 JSON_TYPE = "application/json"
 BINARY_TYPE = "application/octet-stream"
@@ -375,7 +382,65 @@ def parse_tell(body: bytes, binary: bool) -> TellRequest:
     try:
         return TellRequest.model_validate_json(body)
     except ValidationError as error:
-        raise BodyProblems(error.errors(include_input=False, include_url=False)) from None
+        raise BodyProblems(_problems(error)) from None
+
+
+def _problems(error: ValidationError) -> list[dict]:
+    """pydantic's errors without the input, and with their context as text (so they pickle)."""
+    problems = error.errors(include_input=False, include_url=False)
+    for problem in problems:
+        if "ctx" in problem:
+            problem["ctx"] = {key: str(value) for key, value in problem["ctx"].items()}
+    return problems
+
+
+def parse_json_tell(body: bytes) -> tuple[tuple | None, list[dict] | None]:
+    """In a parser process: ((return, secret, (states, actions, rewards) or None, terminated), None) for a
+    valid JSON tell, (None, problems) for an invalid one. The arrays are float64 and fully validated."""
+    try:
+        told = TellRequest.model_validate_json(body)
+    except ValidationError as error:
+        return None, _problems(error)
+    trajectory = told.trajectory
+    if trajectory is None:
+        return (told.return_, told.secret, None, None), None
+    return (told.return_, told.secret, trajectory.arrays(), trajectory.terminated), None
+
+
+class TellParsers:
+    """``processes`` processes parsing long JSON tells (started on the first one: most servers never get
+    one), so that neither the parse's hold on the interpreter nor its memory touch the server."""
+
+    def __init__(self, processes: int = PARSE_WORKERS):
+        self.processes = processes
+        self._pool: ProcessPoolExecutor | None = None
+
+    def _executor(self) -> ProcessPoolExecutor:
+        if self._pool is None:
+            # spawn: the server has threads, which a fork would copy in whatever state they are in
+            self._pool = ProcessPoolExecutor(self.processes, mp_context=multiprocessing.get_context("spawn"))
+        return self._pool
+
+    async def parse(self, body: bytes) -> TellRequest:
+        """The TellRequest of a JSON body; BodyProblems when it is not a valid one."""
+        pool = self._executor()
+        try:
+            parsed, problems = await asyncio.wrap_future(pool.submit(parse_json_tell, body))
+        except BrokenProcessPool:  # a parser process died (killed for its memory, say): new ones next time
+            if self._pool is pool:
+                self._pool = None
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+        if problems is not None:
+            raise BodyProblems(problems)
+        ret, secret, arrays, terminated = parsed
+        trajectory = None if arrays is None else Trajectory.from_checked_arrays(*arrays, terminated)
+        return TellRequest.model_construct(return_=ret, trajectory=trajectory, secret=secret)
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
 
 
 # -- the application ----------------------------------------------------------------------------------------
@@ -400,12 +465,14 @@ def create_app(
         behind something that does; ``mboa serve`` always passes them).
     """
     authenticator = authenticator or Authenticator.open()
+    parsers = TellParsers()
     parse_slots: list[anyio.CapacityLimiter] = []  # made on first use, inside the serving event loop
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         studies.start_lease_watcher(lease_check_seconds)
         yield
+        parsers.close()
         studies.close()
 
     app = FastAPI(
@@ -602,12 +669,14 @@ def create_app(
                 return JSONResponse(
                     {"detail": "the body was cut off", "code": "bad_request"}, status_code=400
                 )
-            if len(body) <= LARGE_BODY_BYTES:
+            if len(body) <= INLINE_BODY_BYTES:
                 told = parse_tell(body, binary)
-            else:
+            elif binary:
                 if not parse_slots:
-                    parse_slots.append(anyio.CapacityLimiter(PARSE_THREADS))
-                told = await anyio.to_thread.run_sync(parse_tell, body, binary, limiter=parse_slots[0])
+                    parse_slots.append(anyio.CapacityLimiter(PARSE_WORKERS))
+                told = await anyio.to_thread.run_sync(decode_tell, body, limiter=parse_slots[0])
+            else:
+                told = await parsers.parse(body)
             del body
             trial, _ = await run_in_threadpool(
                 studies.tell, name, trial_id, told.return_, told.trajectory, told.secret, arrived=arrived
