@@ -179,23 +179,6 @@ def _exposed(args: argparse.Namespace, host: str) -> list[str]:
     return exposed
 
 
-def _accepted_options(function, **options) -> dict:
-    """The keyword ``options`` that ``function`` takes. Transitional, while issue 10 adds ``authenticator``,
-    ``allowed_hosts`` and ``config_file`` to ``create_app`` and ``ZenohBridge.open``: an option that matters
-    (tokens configured, a Zenoh config file) and is not taken yet stops the server rather than being dropped.
-    """
-    import inspect
-
-    accepted = inspect.signature(function).parameters
-    matters = {"config_file": options.get("config_file") is not None}
-    if "authenticator" in options:
-        matters["authenticator"] = options["authenticator"].enabled
-    missing = [k for k in options if k not in accepted and matters.get(k, False)]
-    if missing:
-        raise SystemExit(f"mboa serve: {function.__qualname__} does not take {', '.join(missing)} yet")
-    return {k: v for k, v in options.items() if k in accepted}
-
-
 def serve(args: argparse.Namespace) -> int:
     """HTTP and (unless --no-zenoh) Zenoh in one process, on one ``Studies``."""
     host, _, port = args.http.rpartition(":")
@@ -212,7 +195,7 @@ def serve(args: argparse.Namespace) -> int:
     except ValueError as error:  # one line naming the file and what is wrong; never a token
         print(f"mboa serve: {error}", file=sys.stderr)
         return 2
-    exposed = [] if authenticator.enabled else " and ".join(_exposed(args, host))
+    exposed = "" if authenticator.enabled else " and ".join(_exposed(args, host))
     if exposed and not args.insecure_no_auth:
         print(
             f"mboa serve: refusing to serve {exposed} without authentication (anyone who reaches it could "
@@ -234,26 +217,21 @@ def serve(args: argparse.Namespace) -> int:
 
     from mboa.service.http import create_app
     from mboa.service.store import open_store
-    from mboa.service.studies import Studies
+    from mboa.service.studies import Limits, Studies
 
     given = {
         "max_studies": args.max_studies,
         "max_running_trials": args.max_running_trials,
         "max_queued_asks": args.max_queued_asks,
     }
-    given = {field: value for field, value in given.items() if value is not None}
-    options = {}
-    if given:  # otherwise the defaults of Limits
-        from mboa.service.studies import Limits
-
-        options["limits"] = Limits(**given)
+    limits = Limits(**{field: value for field, value in given.items() if value is not None})
     try:
         store = open_store(args.storage)
     except Exception as error:  # a bad URL, an unreachable store, a store of a newer schema (SchemaTooNew)
         # The store's message names the store (with any password hidden); the URL itself is not echoed.
         print(f"mboa serve: cannot open the store: {error}", file=sys.stderr)
         return 2
-    studies = Studies(store, prefetch=not args.no_prefetch, **options)
+    studies = Studies(store, prefetch=not args.no_prefetch, limits=limits)
     bridge = None
     if not args.no_zenoh:
         import zenoh
@@ -267,9 +245,8 @@ def serve(args: argparse.Namespace) -> int:
                 listen,
                 args.zenoh_connect,
                 scouting=args.zenoh_scouting,
-                **_accepted_options(
-                    ZenohBridge.open, authenticator=authenticator, config_file=args.zenoh_config
-                ),
+                authenticator=authenticator,
+                config_file=args.zenoh_config,
             )
         except zenoh.ZError as error:
             studies.close()
@@ -287,9 +264,7 @@ def serve(args: argparse.Namespace) -> int:
                 bridge.close()
             super().handle_exit(sig, frame)
 
-    app = create_app(
-        studies, **_accepted_options(create_app, authenticator=authenticator, allowed_hosts=hosts)
-    )
+    app = create_app(studies, authenticator=authenticator, allowed_hosts=hosts)
     config = uvicorn.Config(app, host=host.strip("[]"), port=int(port), log_level=args.log_level)
     try:
         Server(config).run()

@@ -12,6 +12,7 @@ import stat
 import subprocess
 import sys
 
+import httpx
 import pytest
 
 from mboa.cli import _endpoint_host, allowed_hosts
@@ -25,7 +26,7 @@ from mboa.service.auth import (
     new_token,
     token_digest,
 )
-from tests.conftest import ROOT, free_port
+from tests.conftest import ROOT, RunningServer, free_port, small_spec, wait_until_healthy
 
 ADMIN_TOKEN = new_token()
 WORKER_TOKEN = new_token()
@@ -363,3 +364,79 @@ def test_a_readable_file_of_plain_tokens_is_warned_about(tmp_path, caplog):
     caplog.clear()
     Authenticator.from_file(plain)
     assert caplog.records == []
+
+
+# -- mboa serve: what it starts with -----------------------------------------------------------------------
+def test_insecure_no_auth_gets_past_the_refusal(tmp_path):
+    """192.0.2.7 (TEST-NET-1) is on no interface here: the server opens its store, then cannot bind."""
+    db = tmp_path / "studies.db"
+    port = str(free_port())
+    result = mboa(
+        "serve",
+        "--storage",
+        f"sqlite:///{db}",
+        "--http",
+        f"192.0.2.7:{port}",
+        "--no-zenoh",
+        "--insecure-no-auth",
+    )
+    assert "WARNING: serving HTTP on 192.0.2.7 without authentication" in result.stderr
+    assert "refusing" not in result.stderr
+    # uvicorn's bind error (exit 3, a startup failure), after the store was opened.
+    assert result.returncode == 3 and "cannot assign requested address" in result.stderr.lower()
+    assert db.exists()
+
+
+def test_a_wildcard_bind_with_tokens_and_limits(tmp_path):
+    """--http 0.0.0.0 with a token file: loopback Host values accepted, others not; the token required;
+    --max-studies reaches the studies."""
+    token = new_token()
+    path = write(
+        tmp_path / "tokens.json", {"tokens": [{"name": "w", "role": "worker", "sha256": token_digest(token)}]}
+    )
+    port = free_port()
+    log = tmp_path / "server.log"
+    environment = {k: v for k, v in os.environ.items() if k not in ("MBOA_TOKEN_FILE", "MBOA_TOKEN")}
+    process = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "mboa",
+            "serve",
+            "--storage",
+            f"sqlite:///{tmp_path / 'studies.db'}",
+            "--http",
+            f"0.0.0.0:{port}",
+            "--no-zenoh",
+            "--token-file",
+            path,
+            "--max-studies",
+            "1",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=open(log, "a"),
+        env={**environment, "PYTHONUNBUFFERED": "1"},
+    )
+    server = RunningServer(f"http://127.0.0.1:{port}", process, tmp_path / "studies.db", log)
+    try:
+        wait_until_healthy(server.url, process, log)
+        auth_header = {"authorization": f"Bearer {token}"}
+        assert httpx.get(f"{server.url}/v1/studies").status_code == 401
+        for host in (f"127.0.0.1:{port}", f"localhost:{port}"):
+            assert httpx.get(f"{server.url}/v1/studies", headers={**auth_header, "host": host}).json() == []
+        refused = httpx.get(
+            f"{server.url}/v1/studies", headers={**auth_header, "host": f"evil.example:{port}"}
+        )
+        assert refused.status_code == 400 and refused.json()["code"] == "bad_host"
+        first = httpx.post(
+            f"{server.url}/v1/studies", json=small_spec("a").model_dump(mode="json"), headers=auth_header
+        )
+        assert first.status_code in (200, 201), first.text
+        second = httpx.post(
+            f"{server.url}/v1/studies", json=small_spec("b").model_dump(mode="json"), headers=auth_header
+        )
+        assert second.status_code == 422 and "holds 1 studies" in second.json()["detail"], second.text
+    finally:
+        server.stop()
+    assert "accepting the Host headers" in log.read_text()
