@@ -5,8 +5,9 @@ Every case starts its own ``mboa serve`` (HTTP and Zenoh on free loopback ports,
 directory), samples the server's RSS every 10 ms (psutil) while the case runs, and afterwards checks that
 the process is alive and answers ``/healthz``. The cases, as a hostile client would send them:
 
-- ``json-60mb``: a 60 MB JSON tell (under the 64 MiB request limit) of a cart-pole BOA study;
-- ``json-60mb-x5``: five of them at once;
+- ``json-60mb``: a 60 MB JSON tell (under the 64 MiB request limit) to a cart-pole BOA study;
+- ``json-60mb-fits``: a 60 MB JSON tell to a study whose episodes can be that large (27 state variables,
+  10^5 steps), so that it is read and parsed; ``json-60mb-x5``: five of those at once;
 - ``steps-1e6``: a 10^6-step trajectory, as compact JSON (28 MB) and as the binary MBW1 tell over HTTP and
   over Zenoh (48 MB), with ``/healthz`` timed every 20 ms meanwhile;
 - ``boa-huge``: a BOA study with the longest episodes a spec may declare (``max_episode_steps`` 100 000):
@@ -250,15 +251,18 @@ def ask(http: httpx.Client, name: str, worker: str = "hostile") -> dict:
     return response.json()
 
 
-def json_tell_body(steps: int, secret: str | None, compact: bool = False, seed: int = 0) -> bytes:
-    """A cart-pole-shaped JSON tell of ``steps`` steps: random floats (about 20 characters each), or zeros."""
+def json_tell_body(
+    steps: int, secret: str | None, compact: bool = False, seed: int = 0, width: int = 4
+) -> bytes:
+    """A JSON tell of ``steps`` steps of ``width`` state variables and one action (cart-pole's shapes by
+    default): random floats (about 20 characters each), or zeros."""
     if compact:
-        states = "[" + ",".join(["[0.0,0.0,0.0,0.0]"] * (steps + 1)) + "]"
+        states = "[" + ",".join(["[" + ",".join(["0.0"] * width) + "]"] * (steps + 1)) + "]"
         actions = "[" + ",".join(["[0.0]"] * steps) + "]"
         rewards = "[" + ",".join(["0.0"] * steps) + "]"
     else:
         rng = np.random.default_rng(seed)
-        states = json.dumps(rng.normal(size=(steps + 1, 4)).tolist())
+        states = json.dumps(rng.normal(size=(steps + 1, width)).tolist())
         actions = json.dumps(rng.normal(size=(steps, 1)).tolist())
         rewards = json.dumps(rng.normal(size=steps).tolist())
     trajectory = f'{{"states":{states},"actions":{actions},"rewards":{rewards},"terminated":false}}'
@@ -320,42 +324,70 @@ class Outcome:
 
 
 _BODY_CACHE: dict[tuple, bytes] = {}
+WIDE = 27  # state variables of the study that can take a 60 MB tell: 10^5 steps of 27 + 1 + 1 numbers
 
 
-def body_60mb(secret: str | None) -> bytes:
-    """A JSON tell of about 60 MB (random floats): about 460 000 cart-pole steps."""
-    key = ("60mb",)
-    if key not in _BODY_CACHE:
-        _BODY_CACHE[key] = json_tell_body(460_000, "SECRET")
-    return _BODY_CACHE[key].replace(b'"SECRET"', json.dumps(secret).encode(), 1)
+def body_60mb(secret: str | None, width: int) -> bytes:
+    """A JSON tell of about 60 MB (random floats): 470 000 cart-pole steps, or 10^5 steps of ``width``."""
+    steps = 470_000 if width == 4 else 100_000
+    if width not in _BODY_CACHE:
+        _BODY_CACHE[width] = json_tell_body(steps, "SECRET", width=width)
+    return _BODY_CACHE[width].replace(b'"SECRET"', json.dumps(secret).encode(), 1)
+
+
+def wide_spec(name: str):
+    """A BOA study whose tells may be 60 MB: 27 state variables, episodes of up to 10^5 steps."""
+    spec = boa_spec(name, max_episode_steps=100_000)
+    policy = spec.policy.model_copy(update={"observation_size": WIDE, "observation_scale": None})
+    return spec.model_copy(update={"policy": policy})
 
 
 def case_json_60mb(server: Server) -> Outcome:
     with server.http as http:
         create(http, boa_spec("big")).raise_for_status()
         trial = ask(http, "big")
-        body = body_60mb(trial.get("secret"))
+        body = body_60mb(trial.get("secret"), 4)
         reply = send(lambda: http.post(tell_path("big", trial), content=body, headers=JSON))
-    return Outcome(f"POST .../tell, {len(body) / 1e6:.0f} MB JSON (460 000 steps)", reply)
+    return Outcome(f"{len(body) / 1e6:.0f} MB JSON tell (470 000 steps) to a cart-pole BOA study", reply)
 
 
-def case_json_60mb_x5(server: Server) -> Outcome:
+def _json_60mb_fits(server: Server, count: int) -> Outcome:
     with server.http as http:
-        create(http, boa_spec("big")).raise_for_status()
-        trials = [ask(http, "big", f"w{k}") for k in range(5)]
-    bodies = [body_60mb(t.get("secret")) for t in trials]
-    replies: list[str] = [""] * 5
+        create(http, wide_spec("wide")).raise_for_status()
+        trials = [ask(http, "wide", f"w{k}") for k in range(count)]
+    bodies = [body_60mb(t.get("secret"), WIDE) for t in trials]
+    replies: list[str] = [""] * count
+    seconds: list[float] = [0.0] * count
 
     def one(k: int) -> None:
         with server.http as http:
-            replies[k] = send(lambda: http.post(tell_path("big", trials[k]), content=bodies[k], headers=JSON))
+            started = time.perf_counter()
+            replies[k] = send(
+                lambda: http.post(tell_path("wide", trials[k]), content=bodies[k], headers=JSON)
+            )
+            seconds[k] = time.perf_counter() - started
 
-    threads = [threading.Thread(target=one, args=(k,)) for k in range(5)]
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join()
-    return Outcome(f"5 x POST .../tell at once, {len(bodies[0]) / 1e6:.0f} MB JSON each", summarize(replies))
+    with timing_health(server) as health:
+        threads = [threading.Thread(target=one, args=(k,)) for k in range(count)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+    what = "a" if count == 1 else f"{count} at once:"
+    return Outcome(
+        f"{what} {len(bodies[0]) / 1e6:.0f} MB JSON tell (10^5 steps of {WIDE} + 1 + 1 numbers) to a BOA study "
+        "whose bound takes it",
+        summarize(replies),
+        f"slowest reply {max(seconds):.1f} s; /healthz max {max(health, default=float('nan')) * 1e3:.0f} ms",
+    )
+
+
+def case_json_60mb_fits(server: Server) -> Outcome:
+    return _json_60mb_fits(server, 1)
+
+
+def case_json_60mb_x5(server: Server) -> Outcome:
+    return _json_60mb_fits(server, 5)
 
 
 def case_steps_1e6(server: Server) -> Outcome:
@@ -698,6 +730,7 @@ def case_malformed(server: Server) -> Outcome:
 
 CASES: dict[str, tuple[str, Callable[[Server], Outcome]]] = {
     "json-60mb": ("a 60 MB JSON tell", case_json_60mb),
+    "json-60mb-fits": ("a 60 MB JSON tell the study takes", case_json_60mb_fits),
     "json-60mb-x5": ("five 60 MB JSON tells at once", case_json_60mb_x5),
     "steps-1e6": ("a 10^6-step trajectory", case_steps_1e6),
     "boa-huge": ("a BOA study with huge trajectories", case_boa_huge),
