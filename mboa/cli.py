@@ -68,7 +68,8 @@ def _serve_arguments(parser: argparse.ArgumentParser) -> None:
         default=[],
         metavar="HOST[:PORT]",
         help="another Host header value to accept (repeatable; the bound address, and localhost, 127.0.0.1 "
-        "and [::1] on a loopback or wildcard bind, are accepted); without a port, also HOST:PORT of --http",
+        "and [::1] on a loopback or wildcard bind, are accepted); without a port, also HOST:PORT of --http; "
+        "'*' accepts any",
     )
     security.add_argument(
         "--insecure-no-auth",

@@ -336,6 +336,7 @@ def test_allowed_hosts_of_other_binds_and_extra_names():
         "[2001:db8::1]",
         "[2001:db8::1]:8080",
     ]
+    assert "*" in allowed_hosts("127.0.0.1", 8080, ["*"])  # the HTTP Host check then accepts any
     wildcard = allowed_hosts("0.0.0.0", 8080, [])
     assert "0.0.0.0:8080" not in wildcard
     assert {"localhost:8080", "127.0.0.1:8080", f"{socket.gethostname().lower()}:8080"} <= set(wildcard)
