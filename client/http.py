@@ -27,6 +27,9 @@ from mboa.client.study import (
     raise_for_error,
     token_from_environment,
 )
+from mboa.client.wire import encode_tell
+
+BINARY = "application/octet-stream"
 
 __all__ = [
     "Client",
@@ -108,18 +111,34 @@ class HTTPTransport:
     ) -> Any:
         method, template = ROUTES[operation]
         path = template.format(name=name, trial_id=trial_id)
-        json = None if body is None else body.model_dump(mode="json", by_alias=True)
         params = {"state": state} if state else None
-        return self.send(method, path, json=json, params=params, idempotent=operation not in NOT_IDEMPOTENT)
+        idempotent = operation not in NOT_IDEMPOTENT
+        if operation == "tell" and body.trajectory is not None:
+            # A trajectory travels in the binary form (mboa.client.wire): 8 bytes a value, read without parsing.
+            binary = encode_tell(body.return_, body.trajectory, body.secret)
+            return self.send(method, path, content=binary, idempotent=idempotent)
+        json = None if body is None else body.model_dump(mode="json", by_alias=True)
+        return self.send(method, path, json=json, params=params, idempotent=idempotent)
 
     def send(
-        self, method: str, path: str, *, json: Any = None, params: dict | None = None, idempotent: bool = True
+        self,
+        method: str,
+        path: str,
+        *,
+        json: Any = None,
+        params: dict | None = None,
+        idempotent: bool = True,
+        content: bytes | None = None,
     ) -> Any:
-        """One HTTP request with the retry rules of the module docstring; the decoded JSON reply."""
+        """One HTTP request with the retry rules of the module docstring; the decoded JSON reply. ``content``
+        is a binary body (``application/octet-stream``) instead of ``json``."""
         retrying = Retrying(self.endpoint, self.retry_seconds, self.retries)
+        headers = None if content is None else {"Content-Type": BINARY}
         while True:
             try:
-                response = self._http.request(method, path, json=json, params=params)
+                response = self._http.request(
+                    method, path, json=json, params=params, content=content, headers=headers
+                )
                 break
             except httpx.TimeoutException as error:
                 if isinstance(error, httpx.ConnectTimeout | httpx.PoolTimeout):

@@ -82,7 +82,7 @@ def test_unknown_study_and_trial_are_404(server):
         ("GET", "/v1/studies/pole/trials/7"),
         ("GET", "/v1/studies/pole/best"),
     ]:
-        reply = httpx.request(method, f"{server.url}{path}")
+        reply = httpx.request(method, f"{server.url}{path}", json={} if method == "POST" else None)
         assert reply.status_code == 404, f"{method} {path} gave {reply.status_code}, not 404"
         assert reply.json()["code"] == "not_found"
     reply = httpx.post(f"{server.url}/v1/studies/nope/trials/0/tell", json={"return": 1.0})
