@@ -316,18 +316,23 @@ class BodyProblems(Exception):
 
 
 # -- the tell's body ----------------------------------------------------------------------------------------
-async def read_json_body(request: Request, limit: int) -> bytes:
+def too_large(bound: str, limit: int, body: str = "is longer") -> TooLarge:
+    """The 413 of a tell body over ``limit`` bytes; ``bound`` says where the limit comes from."""
+    return TooLarge(f"{bound}, so a tell of it is at most {limit} bytes; the body {body}")
+
+
+async def read_json_body(request: Request, limit: int, bound: str = "this study") -> bytes:
     """The whole body, refused with TooLarge as soon as it passes ``limit`` bytes."""
     chunks, size = [], 0
     async for chunk in request.stream():
         size += len(chunk)
         if size > limit:
-            raise TooLarge(f"a tell of this study is at most {limit} bytes; the body is longer")
+            raise too_large(bound, limit)
         chunks.append(chunk)
     return b"".join(chunks)
 
 
-async def read_binary_body(request: Request, limit: int, check_steps) -> bytes:
+async def read_binary_body(request: Request, limit: int, check_steps, bound: str = "this study") -> bytes:
     """The whole MBW1 body. Its header is read (and ``check_steps(steps)`` called) before the arrays: a
     header whose shapes need more than ``limit`` bytes is refused (TooLarge) before they are received, and
     so is a body longer than its shapes say (WireError 400)."""
@@ -336,7 +341,7 @@ async def read_binary_body(request: Request, limit: int, check_steps) -> bytes:
     async for chunk in request.stream():
         size += len(chunk)
         if size > limit:
-            raise TooLarge(f"a tell of this study is at most {limit} bytes; the body is longer")
+            raise too_large(bound, limit)
         chunks.append(chunk)
         if expected is None:
             prefix += chunk
@@ -348,9 +353,7 @@ async def read_binary_body(request: Request, limit: int, check_steps) -> bytes:
                 expected = 8 + header_length + _array_bytes(header)
                 check_steps(header_steps(header))
                 if expected > limit:
-                    raise TooLarge(
-                        f"the header's shapes need {expected} bytes; a tell of this study is at most {limit}"
-                    )
+                    raise too_large(bound, limit, f"would be {expected} (its header's shapes)")
                 prefix = bytearray()
         if expected is not None and size > expected:
             raise WireError(400, f"the header's shapes need {expected} bytes; the body is longer")
@@ -656,15 +659,19 @@ def create_app(
         arrived = studies.clock()
         with studies.arrival(name, trial_id):  # the lease does not run out while the body is on its way
             limit = studies.max_tell_bytes(name)
+            spec = studies.get(name).spec
+            bound = "model.horizon" if spec.model is not None else "max_episode_steps"
+            bound = f"study {name!r} has episodes of at most {spec.episode_steps} steps ({bound})"
             declared = request.headers.get("content-length")
             if declared is not None and declared.strip().isdigit() and int(declared) > limit:
-                raise TooLarge(f"a tell of this study is at most {limit} bytes; the body has {declared}")
+                raise too_large(bound, limit, f"has {int(declared)}")
             binary = media_type(request.headers.get("content-type")) == BINARY_TYPE
             try:
                 if binary:
-                    body = await read_binary_body(request, limit, lambda n: studies.check_tell_steps(name, n))
+                    check = lambda steps: studies.check_tell_steps(name, steps)  # noqa: E731
+                    body = await read_binary_body(request, limit, check, bound)
                 else:
-                    body = await read_json_body(request, limit)
+                    body = await read_json_body(request, limit, bound)
             except ClientDisconnect:
                 return JSONResponse(
                     {"detail": "the body was cut off", "code": "bad_request"}, status_code=400
