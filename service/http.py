@@ -52,10 +52,12 @@ from pathlib import Path as PathLib
 from typing import Any
 
 import anyio
+import numpy as np
+import pydantic_core
 from fastapi import Depends, FastAPI, Path, Query, Request, Security
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_swagger_ui_html
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
 from pydantic import ValidationError
@@ -78,7 +80,7 @@ from mboa.client.schema import (
     Trajectory,
     Trial,
 )
-from mboa.client.wire import MAX_HEADER_BYTES, WireError, decode_tell, header_steps, read_header
+from mboa.client.wire import MAX_HEADER_BYTES, WireError, decode_tell, encode_tell, header_steps, read_header
 from mboa.service.auth import Authenticator, Forbidden, Principal, Unauthorized
 from mboa.service.studies import (
     MAX_REQUEST_BYTES,
@@ -100,6 +102,8 @@ MAX_TELL_BYTES = MAX_REQUEST_BYTES
 # Tell bodies up to this are parsed on the event loop (a BOA tell, a 1000-step cart-pole episode: a few
 # milliseconds at most); longer ones off it, at most PARSE_WORKERS at once.
 INLINE_BODY_BYTES = 256 * 1024
+# Trajectories of up to this many values are written as JSON on the event loop (about as long as the above).
+INLINE_TRAJECTORY_VALUES = 16 * 1024
 PARSE_WORKERS = 2
 
 JSON_TYPE = "application/json"
@@ -203,6 +207,22 @@ class HostCheck:
                 "this server does not answer to that Host header (mboa serve --allow-host NAME adds one)",
             )
         await self.app(scope, receive, send)
+
+
+def prefers_binary(accept: str | None) -> bool:
+    """Whether an Accept header prefers ``application/octet-stream`` to ``application/json``."""
+    weights: dict[str, float] = {}
+    for part in (accept or "").split(","):
+        kind, *parameters = (piece.strip() for piece in part.split(";"))
+        weight = 1.0
+        for parameter in parameters:
+            if parameter.lower().startswith("q="):
+                try:
+                    weight = float(parameter[2:])
+                except ValueError:
+                    weight = 0.0
+        weights[kind.lower()] = max(weight, weights.get(kind.lower(), 0.0))
+    return weights.get(BINARY_TYPE, 0.0) > weights.get(JSON_TYPE, 0.0)
 
 
 def media_type(value: str | None) -> str | None:
@@ -410,9 +430,21 @@ def parse_json_tell(body: bytes) -> tuple[tuple | None, list[dict] | None]:
     return (told.return_, told.secret, trajectory.arrays(), trajectory.terminated), None
 
 
-class TellParsers:
-    """``processes`` processes parsing long JSON tells (started on the first one: most servers never get
-    one), so that neither the parse's hold on the interpreter nor its memory touch the server."""
+def trajectory_json(states: np.ndarray, actions: np.ndarray, rewards: np.ndarray, terminated: bool) -> bytes:
+    """A stored trajectory as the JSON of :class:`Trajectory` (in a JSON worker process, when it is long)."""
+    document = {
+        "states": states.tolist(),
+        "actions": actions.tolist(),
+        "rewards": rewards.tolist(),
+        "terminated": bool(terminated),
+    }
+    return pydantic_core.to_json(document)  # about 3 times as fast as json.dumps
+
+
+class JsonWorkers:
+    """``processes`` processes that parse long JSON tells and write long trajectories as JSON (started on the
+    first one: most servers never get one), so that neither the hold of the work on the interpreter nor its
+    memory touch the server: what crosses is bytes and float64 arrays."""
 
     def __init__(self, processes: int = PARSE_WORKERS):
         self.processes = processes
@@ -424,16 +456,20 @@ class TellParsers:
             self._pool = ProcessPoolExecutor(self.processes, mp_context=multiprocessing.get_context("spawn"))
         return self._pool
 
-    async def parse(self, body: bytes) -> TellRequest:
-        """The TellRequest of a JSON body; BodyProblems when it is not a valid one."""
+    async def run(self, function, *args):
+        """``function(*args)`` in one of the processes."""
         pool = self._executor()
         try:
-            parsed, problems = await asyncio.wrap_future(pool.submit(parse_json_tell, body))
-        except BrokenProcessPool:  # a parser process died (killed for its memory, say): new ones next time
+            return await asyncio.wrap_future(pool.submit(function, *args))
+        except BrokenProcessPool:  # a worker process died (killed for its memory, say): new ones next time
             if self._pool is pool:
                 self._pool = None
             pool.shutdown(wait=False, cancel_futures=True)
             raise
+
+    async def parse(self, body: bytes) -> TellRequest:
+        """The TellRequest of a JSON body; BodyProblems when it is not a valid one."""
+        parsed, problems = await self.run(parse_json_tell, body)
         if problems is not None:
             raise BodyProblems(problems)
         ret, secret, arrays, terminated = parsed
@@ -468,14 +504,14 @@ def create_app(
         behind something that does; ``mboa serve`` always passes them).
     """
     authenticator = authenticator or Authenticator.open()
-    parsers = TellParsers()
+    workers = JsonWorkers()
     parse_slots: list[anyio.CapacityLimiter] = []  # made on first use, inside the serving event loop
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         studies.start_lease_watcher(lease_check_seconds)
         yield
-        parsers.close()
+        workers.close()
         studies.close()
 
     app = FastAPI(
@@ -683,7 +719,7 @@ def create_app(
                     parse_slots.append(anyio.CapacityLimiter(PARSE_WORKERS))
                 told = await anyio.to_thread.run_sync(decode_tell, body, limiter=parse_slots[0])
             else:
-                told = await parsers.parse(body)
+                told = await workers.parse(body)
             del body
             trial, _ = await run_in_threadpool(
                 studies.tell, name, trial_id, told.return_, told.trajectory, told.secret, arrived=arrived
@@ -743,14 +779,30 @@ def create_app(
         "/v1/studies/{name}/trials/{trial_id}/trajectory",
         tags=["trials"],
         response_model=Trajectory,
-        responses=errors(401, 403, 404, 422),
+        responses={
+            200: {
+                "description": f"the trajectory, as {JSON_TYPE} (Trajectory) or, when the Accept header "
+                f"prefers {BINARY_TYPE}, in the binary MBW1 form (mboa.client.wire.decode_trajectory)",
+                "content": {BINARY_TYPE: {"schema": {"type": "string", "format": "binary"}}},
+            },
+            **errors(401, 403, 404, 422),
+        },
         dependencies=[reads],
     )
-    def get_trajectory(name: str = StudyName, trial_id: int = TrialId):
-        stored = studies.trajectory(name, trial_id)
+    async def get_trajectory(request: Request, name: str = StudyName, trial_id: int = TrialId):
+        """A complete trial's trajectory. A long one is written off the event loop."""
+        stored = await run_in_threadpool(studies.trajectory, name, trial_id)
         if stored is None:
             raise TrialNotFound(f"trial {trial_id} of study {name!r} has no trajectory")
-        return Trajectory.from_arrays(stored.states, stored.actions, stored.rewards, stored.terminated)
+        arrays = (stored.states, stored.actions, stored.rewards)
+        if prefers_binary(request.headers.get("accept")):
+            trajectory = Trajectory.from_checked_arrays(*arrays, stored.terminated)
+            return Response(encode_tell(None, trajectory), media_type=BINARY_TYPE)
+        if sum(a.size for a in arrays) <= INLINE_TRAJECTORY_VALUES:
+            body = trajectory_json(*arrays, stored.terminated)
+        else:
+            body = await workers.run(trajectory_json, *arrays, stored.terminated)
+        return Response(body, media_type=JSON_TYPE)
 
     @app.get(
         "/v1/studies/{name}/best",

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from mboa.client.schema import StudySpec, Trajectory
-from mboa.client.wire import encode_tell
+from mboa.client.wire import decode_trajectory, encode_tell
 from mboa.sims.cartpole import preset
 from tests.conftest import episode, small_spec, stopped_at_exit, trajectory_rows
 from tests.test_http_security import ask, create, start_serve, tell_body, trials
@@ -242,42 +242,69 @@ def long_tell(steps: int, width: int, secret: str) -> bytes:
     ).encode()
 
 
-def test_healthz_answers_while_a_large_tell_is_parsed(server):
-    """A ~30 MB tell with a wrong secret: once it is sent, the server has nothing to do until its reply (403)
-    but parse it. /healthz is asked again and again meanwhile, and answers in the middle of that time: the
-    parse does not hold the event loop."""
-    assert create(server.url, big_spec()).status_code == 201
-    trial = ask(server.url, "big")
-    body = long_tell(100_000, 32, "not-the-secret")
-    assert 20e6 < len(body) < 64 * 2**20
-    tell = f"{server.url}/v1/studies/big/trials/{trial['id']}/tell"
-    # A first one, so that the second is timed on a server that has parsed one already (started what it
-    # parses large bodies with).
-    assert httpx.post(tell, content=body, headers=JSON, timeout=120).status_code == 403
-    address = urlsplit(server.url)
+def healthz_during(url: str, method: str, path: str, body: bytes | None = None) -> tuple[int, bytes]:
+    """Send one request and, until its reply begins, ask /healthz again and again; assert that /healthz
+    answered in the middle half of that time (so whatever the server did for the request did not hold its
+    event loop). Returns the request's (status, body)."""
+    address = urlsplit(url)
     connection = http.client.HTTPConnection(address.hostname, address.port, timeout=120)
     answered: list[float] = []
-    with httpx.Client(base_url=server.url, timeout=30) as health:
-        assert health.get("/healthz").status_code == 200  # the connection is open before the tell
-        connection.request("POST", f"/v1/studies/big/trials/{trial['id']}/tell", body, JSON)
-        sent = time.monotonic()  # the body is in the server's socket buffers, or read already
+    with httpx.Client(base_url=url, timeout=30) as health:
+        assert health.get("/healthz").status_code == 200  # the connection is open before the request
+        connection.request(method, path, body, JSON if body is not None else {})
+        sent = time.monotonic()  # a body is in the server's socket buffers, or read already
         while not select.select([connection.sock], [], [], 0)[0]:
             reply = health.get("/healthz")
             assert reply.status_code == 200
-            if not select.select([connection.sock], [], [], 0)[0]:  # still no reply to the tell
+            if not select.select([connection.sock], [], [], 0)[0]:  # still no reply to the request
                 answered.append(time.monotonic())
         replied = time.monotonic()
-    told = connection.getresponse()
-    assert told.status == 403, told.read()[:300]
+    response = connection.getresponse()
+    status, content = response.status, response.read()
     connection.close()
     window = replied - sent
     middle = [t for t in answered if sent + window / 4 <= t <= sent + 3 * window / 4]
     assert len(middle) >= 3, (
-        f"/healthz answered {len(answered)} times during the {window:.2f} s the tell took, "
+        f"/healthz answered {len(answered)} times during the {window:.2f} s {method} {path} took, "
         f"{len(middle)} of them in its middle half"
     )
+    return status, content
+
+
+def test_healthz_answers_while_a_large_tell_is_parsed(server):
+    """A ~30 MB tell with a wrong secret: once it is sent, the server has nothing to do until its reply (403)
+    but parse it, and /healthz answers in the middle of that time: the parse does not hold the event loop."""
+    assert create(server.url, big_spec()).status_code == 201
+    trial = ask(server.url, "big")
+    body = long_tell(100_000, 32, "not-the-secret")
+    assert 20e6 < len(body) < 64 * 2**20
+    tell = f"/v1/studies/big/trials/{trial['id']}/tell"
+    # A first one, so that the second is timed on a server that has parsed one already (started what it
+    # parses large bodies with).
+    assert httpx.post(f"{server.url}{tell}", content=body, headers=JSON, timeout=120).status_code == 403
+    status, reply = healthz_during(server.url, "POST", tell, body)
+    assert status == 403 and json.loads(reply)["code"] == "forbidden", reply[:300]
     assert [t["state"] for t in trials(server.url, "big")] == ["running"]
     assert trajectory_rows(server.db_path, "big") == 0
+
+
+def test_healthz_answers_while_a_long_trajectory_is_written_as_json(server):
+    create(server.url, big_spec())
+    trial = ask(server.url, "big")
+    steps = 100_000
+    states = np.round(np.random.default_rng(1).normal(size=(steps + 1, 32)), 3)
+    trajectory = Trajectory.from_arrays(states, np.zeros((steps, 1)), np.ones(steps), False)
+    path = f"/v1/studies/big/trials/{trial['id']}"
+    told = httpx.post(
+        f"{server.url}{path}/tell",
+        content=encode_tell(5.0, trajectory, trial["secret"]),
+        headers=BINARY,
+        timeout=120,
+    )
+    assert told.status_code == 200, told.text
+    assert httpx.get(f"{server.url}{path}/trajectory", timeout=120).status_code == 200  # the first one
+    status, reply = healthz_during(server.url, "GET", f"{path}/trajectory")
+    assert status == 200 and np.array_equal(np.asarray(json.loads(reply)["states"]), states)
 
 
 @pytest.mark.parametrize("encoding", ["json", "binary"])
@@ -302,5 +329,11 @@ def test_a_long_episode_within_the_studys_bound_is_told(server, encoding):
     )
     assert reply.status_code == 200, reply.text[:300]
     assert reply.json()["length"] == steps
-    stored = httpx.get(f"{server.url}/v1/studies/big/trials/{trial['id']}/trajectory", timeout=120).json()
-    assert np.array_equal(np.asarray(stored["states"]), states)
+    read = f"{server.url}/v1/studies/big/trials/{trial['id']}/trajectory"
+    stored = httpx.get(read, timeout=120)
+    assert stored.headers["content-type"] == "application/json"
+    assert np.array_equal(np.asarray(stored.json()["states"]), states)
+    for accept in ("application/octet-stream", "application/json;q=0.5, application/octet-stream"):
+        stored = httpx.get(read, headers={"accept": accept}, timeout=120)
+        assert stored.headers["content-type"] == "application/octet-stream", accept
+        assert decode_trajectory(stored.content) == trajectory
