@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import random
+import re
 import threading
 import time
 import zlib
@@ -41,6 +42,7 @@ TRANSIENT_STATUSES = frozenset({429, 500, 502, 503, 504})
 REPORT_SECONDS = 10.0  # how often a worker that waits says so again
 RETRY_BACKOFF_SECONDS = 1.0  # the longest pause between two attempts before the deadline
 WAIT_BACKOFF_SECONDS = 3.0  # and past it
+_GAVE_UP = re.compile(r" \(gave up after [0-9.]+ s\)$")
 
 
 class Env(Protocol):
@@ -122,7 +124,7 @@ class Patience:
             try:
                 answer = send()
             except ServiceUnavailableError as error:
-                reason = str(error)
+                reason = _GAVE_UP.sub("", error.reason)  # the endpoint is in the line already
             except ServiceError as error:
                 if error.status not in TRANSIENT_STATUSES:
                     raise
