@@ -307,6 +307,32 @@ def test_healthz_answers_while_a_long_trajectory_is_written_as_json(server):
     assert status == 200 and np.array_equal(np.asarray(json.loads(reply)["states"]), states)
 
 
+def test_long_tells_arriving_together_are_each_parsed_and_answered(server):
+    """More long JSON tells at once than there are parse workers: they wait their turn, and each is answered
+    (403 for a wrong secret, 422 for a bad row, 200 for the real one)."""
+    create(server.url, big_spec())
+    trial = ask(server.url, "big")
+    tell = f"{server.url}/v1/studies/big/trials/{trial['id']}/tell"
+    good = long_tell(20_000, 32, trial["secret"])
+    bad_row = good.replace(b"[0.25]", b"[0.25, 1.0]", 1)  # one action row too wide
+    bodies = [long_tell(20_000, 32, f"wrong-{k}") for k in range(4)] + [bad_row, good]
+    assert all(len(body) > 1024 * 1024 for body in bodies)
+    replies: dict[int, httpx.Response] = {}
+
+    def send(k: int) -> None:
+        replies[k] = httpx.post(tell, content=bodies[k], headers=JSON, timeout=120)
+
+    threads = [threading.Thread(target=send, args=(k,)) for k in range(len(bodies))]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    statuses = [replies[k].status_code for k in range(len(bodies))]
+    assert statuses == [403, 403, 403, 403, 422, 200], [replies[k].text[:200] for k in range(len(bodies))]
+    assert replies[4].json()["detail"][0]["loc"][:3] == ["body", "trajectory"]
+    assert [t["state"] for t in trials(server.url, "big")] == ["complete"]
+
+
 @pytest.mark.parametrize("encoding", ["json", "binary"])
 def test_a_long_episode_within_the_studys_bound_is_told(server, encoding):
     """The body limit follows from the study: 100 000 steps of 32 observations are accepted as JSON and

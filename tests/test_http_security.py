@@ -210,6 +210,17 @@ def test_cross_site_posts_without_a_json_content_type_are_415_and_change_nothing
             reply = httpx.post(f"{server.url}{path}", content=content, headers=headers)
             assert reply.status_code == 415, f"{operation} as {kind}: {reply.status_code} {reply.text[:200]}"
             assert reply.json()["code"] == "unsupported_media_type"
+    preflight = httpx.options(
+        f"{server.url}/v1/studies/pole/ask",
+        headers={
+            "origin": "http://evil.example",
+            "access-control-request-method": "POST",
+            "access-control-request-headers": "content-type",
+        },
+    )
+    assert preflight.status_code >= 400 and "access-control-allow-origin" not in preflight.headers, (
+        "a CORS preflight must not be granted: it would let a page of another site send JSON"
+    )
     assert trials(server.url, "pole") == before, "a refused POST changed the trials"
     assert [s["name"] for s in httpx.get(f"{server.url}/v1/studies").json()] == ["pole"]
     assert trajectory_rows(server.db_path, "pole") == 0
