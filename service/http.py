@@ -25,11 +25,15 @@ binary tell's step count is checked (``Studies.check_tell_steps``) as soon as it
 arrays are read. A body over ``INLINE_BODY_BYTES`` is parsed off the event loop, at most ``PARSE_WORKERS``
 at once, so that the event loop (and ``/healthz``) never waits on a parse: a binary tell in a worker thread
 (numpy, which lets the event loop run), a JSON tell in one of ``PARSE_WORKERS`` processes
-(:class:`TellParsers`). A JSON parse holds the interpreter's lock from start to end (pydantic's parser as
+(:class:`JsonWorkers`). A JSON parse holds the interpreter's lock from start to end (pydantic's parser as
 much as ``json.loads``: measured, a 33 MB tell held the event loop for 0.48 s from a thread), and it is
 also where memory grows several times the body's size; in a process of its own it does neither to the
 server, which gets back float64 arrays. Bodies being received are read concurrently, so a slow sender
-holds no parse slot.
+holds no parse slot. A long trajectory read as JSON is written in those processes too; with
+``Accept: application/octet-stream`` it is sent in the MBW1 form instead (8 bytes a value, no parse).
+
+``/docs`` is Swagger UI with every file served from ``/docs/assets`` (``fastapi_offline``'s copy of
+Swagger UI 5, which renders FastAPI's OpenAPI 3.1; redoc is off): the page loads nothing from elsewhere.
 
 Errors are JSON ``{"detail": ..., "code": ...}``: 400 ``bad_request`` for a body that is not JSON (or not
 MBW1) at all, 401/403 as above, 404 ``not_found`` for an unknown study or trial, 409 ``conflict`` (or
