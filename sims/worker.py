@@ -108,6 +108,17 @@ def read_token_file(path: str) -> str:
     raise ValueError(f"{path} holds no token")
 
 
+def _check_zenoh_config(path: str) -> None:
+    """ValueError when ``path`` is not a Zenoh configuration: a worker would otherwise wait for ever for a
+    session that cannot open."""
+    import zenoh
+
+    try:
+        zenoh.Config.from_file(path)
+    except Exception as error:
+        raise ValueError(f"--zenoh-config {path}: {error}") from None
+
+
 def _connect_options(args: argparse.Namespace) -> dict:
     """The options of ``connect`` for this worker: its token, its Zenoh configuration, and no retries in the
     transport (see ``Patience``)."""
@@ -138,6 +149,8 @@ def main(args: argparse.Namespace) -> int:
         return 2
     address = args.http or args.zenoh
     try:
+        if args.zenoh_config:
+            _check_zenoh_config(args.zenoh_config)
         options = _connect_options(args)
         spool = Spool(args.spool or default_directory(args.study))
         client = Patience(address, "open a session").call(lambda: connect(address, **options))
