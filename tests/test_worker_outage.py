@@ -56,12 +56,14 @@ def start_worker(
     lease: float = LEASE,
     task: str = "acrobot",
     seed: int = 0,
+    extra: tuple[str, ...] = (),
+    env: dict[str, str] | None = None,
 ) -> subprocess.Popen:
     """``mboa worker`` as a process; its stdout (one JSON line per acknowledged tell) and stderr go to
     ``{worker_id}.out`` and ``{worker_id}.err`` in ``tmp_path``."""
     command = [sys.executable, "-m", "mboa", "worker", "--task", task, "--study", study, *address]
     command += ["--worker-id", worker_id, "--spool", str(spool), "--lease-seconds", str(lease)]
-    command += ["--seed", str(seed)]
+    command += ["--seed", str(seed), *extra]
     if episodes is not None:
         command += ["--episodes", str(episodes)]
     return subprocess.Popen(
@@ -69,7 +71,7 @@ def start_worker(
         cwd=ROOT,
         stdout=open(tmp_path / f"{worker_id}.out", "a"),
         stderr=open(tmp_path / f"{worker_id}.err", "a"),
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
     )
 
 
@@ -336,6 +338,79 @@ def test_a_spooled_tell_survives_the_worker_and_the_next_worker_sends_it(server_
         assert remote.trajectory(trial.id) == spooled.trajectory
     assert trajectory_count(second.db_path, "respool", trial.id) == 1
     assert Spool(spool).files() == [] and not (spool / REJECTED).exists()
+
+
+ADMIN_TOKEN = "admin-" + "a" * 32
+WORKER_TOKEN = "worker-" + "b" * 32
+
+
+def test_the_worker_takes_its_token_from_a_file_or_the_environment(server_factory, tmp_path, monkeypatch):
+    """Against a server with tokens: ``--token-file`` and ``MBOA_TOKEN`` both work; a wrong token is a one-line
+    error and exit status 2 at once (the worker does not wait for a server that refuses it), without the
+    token in it."""
+    tokens = tmp_path / "tokens.json"
+    tokens.write_text(
+        json.dumps(
+            {
+                "tokens": [
+                    {"name": "ops", "role": "admin", "token": ADMIN_TOKEN},
+                    {"name": "rig", "role": "worker", "token": WORKER_TOKEN, "studies": ["tok*"]},
+                ]
+            }
+        )
+    )
+    tokens.chmod(0o600)
+    monkeypatch.setenv("MBOA_TOKEN_FILE", str(tokens))  # the server started next reads it
+    server = server_factory()
+    with Client(server.url, token=ADMIN_TOKEN) as client:
+        client.create_study(study_spec("tok", task="mountain_car", max_trials=10))
+    token_file = tmp_path / "worker.token"
+    token_file.write_text(f"# the lab rig's token\n{WORKER_TOKEN}\n")
+    wrong_file = tmp_path / "wrong.token"
+    wrong_file.write_text("not-the-token-" + "c" * 32)
+    http = ["--http", server.url]
+    spool = tmp_path / "spool"
+    cases = {
+        "from-file": start_worker(
+            tmp_path,
+            "tok",
+            http,
+            "from-file",
+            spool,
+            episodes=1,
+            task="mountain_car",
+            extra=("--token-file", str(token_file)),
+        ),
+        "from-env": start_worker(
+            tmp_path,
+            "tok",
+            http,
+            "from-env",
+            spool,
+            episodes=1,
+            task="mountain_car",
+            env={"MBOA_TOKEN": WORKER_TOKEN},
+        ),
+        "wrong": start_worker(
+            tmp_path,
+            "tok",
+            http,
+            "wrong",
+            spool,
+            episodes=1,
+            task="mountain_car",
+            extra=("--token-file", str(wrong_file)),
+        ),
+    }
+    try:
+        codes = {name: process.wait(timeout=120) for name, process in cases.items()}
+    finally:
+        for process in cases.values():
+            stop(process)
+    assert codes == {"from-file": 0, "from-env": 0, "wrong": 2}, {n: log_of(tmp_path, n) for n in cases}
+    assert [len(told(tmp_path, name)) for name in ("from-file", "from-env")] == [1, 1]
+    refused = log_of(tmp_path, "wrong")
+    assert "401" in refused and "c" * 32 not in refused and len(refused.strip().splitlines()) == 1
 
 
 # -- the spool's own rules ----------------------------------------------------------------------------------
