@@ -86,6 +86,12 @@ class Principal:
     role: str
     studies: tuple[str, ...] = ("*",)  # fnmatch patterns of study names (case-sensitive)
 
+    def __post_init__(self):
+        if self.role not in ROLES:
+            raise ValueError(f"role {self.role!r} is not one of {', '.join(ROLES)}")
+        if isinstance(self.studies, str) or not self.studies:
+            raise ValueError("studies must be a non-empty tuple of study name patterns")
+
     def allows(self, action: str, study: str | None = None) -> bool:
         """Whether this principal may do ``action`` (on ``study``, when the action concerns one).
 

@@ -203,6 +203,14 @@ def test_roles_actions_and_study_patterns(role, action, study, in_patterns):
         assert "'p'" in str(raised.value)
 
 
+def test_a_principal_has_a_known_role_and_some_studies():
+    with pytest.raises(ValueError, match="role 'root'"):
+        Principal("p", "root")
+    for studies in ((), "arm-*"):
+        with pytest.raises(ValueError, match="non-empty tuple"):
+            Principal("p", "worker", studies)
+
+
 def test_check_authenticates_then_authorizes(authenticator):
     assert authenticator.check(f"Bearer {WORKER_TOKEN}", "run", "arm-1").name == "robots"
     with pytest.raises(Forbidden, match="'robots' may not run study 'cartpole'"):
