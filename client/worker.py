@@ -42,6 +42,7 @@ TRANSIENT_STATUSES = frozenset({429, 500, 502, 503, 504})
 REPORT_SECONDS = 10.0  # how often a worker that waits says so again
 RETRY_BACKOFF_SECONDS = 1.0  # the longest pause between two attempts before the deadline
 WAIT_BACKOFF_SECONDS = 3.0  # and past it
+MAX_RETRY_AFTER_SECONDS = 60.0  # a busy server's Retry-After is followed up to this
 _GAVE_UP = re.compile(r" \(gave up after [0-9.]+ s\)$")
 
 
@@ -121,6 +122,7 @@ class Patience:
         reported_deadline = False
         attempt = 0
         while True:
+            retry_after = None
             try:
                 answer = send()
             except ServiceUnavailableError as error:
@@ -129,6 +131,7 @@ class Patience:
                 if error.status not in TRANSIENT_STATUSES:
                     raise
                 reason = str(error)
+                retry_after = getattr(error, "retry_after", None)  # a 429's Retry-After, when given
             else:
                 if started is not None:
                     self.waited = time.monotonic() - started
@@ -158,7 +161,10 @@ class Patience:
             reported_deadline = reported_deadline or late
             attempt += 1
             longest = WAIT_BACKOFF_SECONDS if late else RETRY_BACKOFF_SECONDS
-            self._sleep(random.uniform(0.5, 1.0) * min(0.1 * 2 ** min(attempt, 10), longest))
+            pause = random.uniform(0.5, 1.0) * min(0.1 * 2 ** min(attempt, 10), longest)
+            if isinstance(retry_after, int | float) and retry_after > 0:
+                pause = max(pause, min(float(retry_after), MAX_RETRY_AFTER_SECONDS))
+            self._sleep(pause)
 
 
 class _Heartbeat:

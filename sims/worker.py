@@ -152,7 +152,6 @@ def main(args: argparse.Namespace) -> int:
         if args.zenoh_config:
             _check_zenoh_config(args.zenoh_config)
         options = _connect_options(args)
-        spool = Spool(args.spool or default_directory(args.study))
         client = Patience(address, "open a session").call(lambda: connect(address, **options))
     except (ValueError, OSError) as error:
         print(f"mboa worker: {error}", file=sys.stderr)
@@ -176,6 +175,7 @@ def main(args: argparse.Namespace) -> int:
                     study = Patience(address, f"create study {args.study}").call(
                         lambda: client.create_study(preset)
                     )
+            spool = Spool(args.spool or default_directory(args.study))
         except (ServiceError, ValueError, OSError) as error:
             print(f"mboa worker: {error}", file=sys.stderr)
             return 2
