@@ -286,6 +286,7 @@ def sample_server(
 
     process = psutil.Process(pid)
     out.update(rss=[], health=[], read=[], health_errors=[], t0=time.monotonic())
+    out["cpu0"], out["machine0"] = sum(process.cpu_times()[:2]), psutil.cpu_times()
 
     def rss() -> None:
         while not stop.is_set():
@@ -294,6 +295,14 @@ def sample_server(
             except psutil.Error as error:
                 out["health_errors"].append(f"rss: {error}")
             stop.wait(RSS_EVERY)
+        try:  # the server's CPU time over the run, and the machine's busy share
+            out["cpu"] = sum(process.cpu_times()[:2]) - out["cpu0"]
+            now, before = psutil.cpu_times(), out["machine0"]
+            busy = sum(now) - now.idle - (sum(before) - before.idle)
+            out["machine_busy"] = busy / max(sum(now) - sum(before), 1e-9)
+            out["cpu_seconds"] = time.monotonic() - out["t0"]
+        except psutil.Error:
+            pass
 
     def health() -> None:
         with httpx.Client(base_url=url, timeout=30) as http:
@@ -458,6 +467,7 @@ def report(args, result, argv) -> str:
     health, read = samples.get("health", []), samples.get("read", [])
     longest_gap = max((s["longest_gap"] for s in summaries), default=float("nan"))
     seconds = result["elapsed"]
+    server_cpu = samples.get("cpu", float("nan")) / samples.get("cpu_seconds", float("nan"))
     total_tells = sum(s["tells"] for s in summaries)
     error_total = sum(errors.values()) + len(samples.get("health_errors", []))
     lines = [
@@ -505,6 +515,8 @@ def report(args, result, argv) -> str:
         f"{max(health, default=float('nan')) * 1e3:.1f} ms |",
         f"| GET the MBOA study p50 / p99 / max ({len(read)} samples) | {percentile_ms(read, 50):.1f} / "
         f"{percentile_ms(read, 99):.1f} / {max(read, default=float('nan')) * 1e3:.1f} ms |",
+        f"| server CPU (100% = one core) / machine busy | {server_cpu * 100:.0f}% / "
+        f"{samples.get('machine_busy', float('nan')) * 100:.0f}% of {os.cpu_count()} cores |",
         f"| server up at the end; errors in its log | {'yes' if result['up'] else 'NO'}; {result['log_errors']} |",
         "",
         machine_line(result["load_before"], result["load_after"]),
