@@ -54,8 +54,9 @@ SLOW_SECONDS = 2.0  # requests slower than this are listed with when they starte
 # -- the results file: each bench writes its own section ---------------------------------------------------
 RELIABILITY_TITLE = "Reliability"
 RELIABILITY_INTRO = (
-    "Written by `bench/soak.py` and `bench/hostile.py` (each replaces its own section, between its markers), "
-    "on this project's 2-core development machine; the crash-test figures come from the suite's crash test."
+    "Sections written by `bench/soak.py` and `bench/hostile.py` (each replaces its own, between its markers) "
+    "on this project's 2-core development machine, which is shared and noisy: each section names its commit "
+    "and the machine's load."
 )
 
 
