@@ -56,8 +56,6 @@ from pathlib import Path as PathLib
 from typing import Any
 
 import anyio
-import numpy as np
-import pydantic_core
 from fastapi import Depends, FastAPI, Path, Query, Request, Security
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_swagger_ui_html
@@ -86,6 +84,7 @@ from mboa.client.schema import (
 )
 from mboa.client.wire import MAX_HEADER_BYTES, WireError, decode_tell, encode_tell, header_steps, read_header
 from mboa.service.auth import Authenticator, Forbidden, Principal, Unauthorized
+from mboa.service.json_work import parse_json_tell, trajectory_json, validation_problems
 from mboa.service.studies import (
     MAX_REQUEST_BYTES,
     REQUEST_ERRORS,
@@ -409,40 +408,7 @@ def parse_tell(body: bytes, binary: bool) -> TellRequest:
     try:
         return TellRequest.model_validate_json(body)
     except ValidationError as error:
-        raise BodyProblems(_problems(error)) from None
-
-
-def _problems(error: ValidationError) -> list[dict]:
-    """pydantic's errors without the input, and with their context as text (so they pickle)."""
-    problems = error.errors(include_input=False, include_url=False)
-    for problem in problems:
-        if "ctx" in problem:
-            problem["ctx"] = {key: str(value) for key, value in problem["ctx"].items()}
-    return problems
-
-
-def parse_json_tell(body: bytes) -> tuple[tuple | None, list[dict] | None]:
-    """In a parser process: ((return, secret, (states, actions, rewards) or None, terminated), None) for a
-    valid JSON tell, (None, problems) for an invalid one. The arrays are float64 and fully validated."""
-    try:
-        told = TellRequest.model_validate_json(body)
-    except ValidationError as error:
-        return None, _problems(error)
-    trajectory = told.trajectory
-    if trajectory is None:
-        return (told.return_, told.secret, None, None), None
-    return (told.return_, told.secret, trajectory.arrays(), trajectory.terminated), None
-
-
-def trajectory_json(states: np.ndarray, actions: np.ndarray, rewards: np.ndarray, terminated: bool) -> bytes:
-    """A stored trajectory as the JSON of :class:`Trajectory` (in a JSON worker process, when it is long)."""
-    document = {
-        "states": states.tolist(),
-        "actions": actions.tolist(),
-        "rewards": rewards.tolist(),
-        "terminated": bool(terminated),
-    }
-    return pydantic_core.to_json(document)  # about 3 times as fast as json.dumps
+        raise BodyProblems(validation_problems(error)) from None
 
 
 class JsonWorkers:
@@ -843,14 +809,8 @@ def _document_tell_body(app: FastAPI) -> None:
 
 
 def _swagger_ui_assets() -> tuple[str, str]:
-    """(directory, favicon file) of the Swagger UI files /docs serves: those of ``fastapi_offline`` (Swagger
-    UI 5, which renders the OpenAPI 3.1 document FastAPI writes), else those of ``swagger_ui_bundle``
-    (Swagger UI 4, which only says it cannot render a 3.1 document)."""
-    try:
-        import fastapi_offline
-    except ImportError:
-        from swagger_ui_bundle import swagger_ui_path
+    """(directory, favicon file) of the Swagger UI files /docs serves: ``fastapi_offline``'s (Swagger UI 5,
+    which renders the OpenAPI 3.1 document FastAPI writes)."""
+    import fastapi_offline
 
-        log.warning("fastapi_offline is not installed: /docs serves Swagger UI 4, which cannot render it")
-        return str(swagger_ui_path), "favicon-32x32.png"
     return str(PathLib(fastapi_offline.__file__).parent / "static"), "favicon.png"

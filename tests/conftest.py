@@ -90,10 +90,11 @@ def start_server(
     storage: str | None = None,
     zenoh_endpoint: str | None = None,
     http_port: int | None = None,
+    extra_args: tuple[str, ...] = (),
 ) -> RunningServer:
     """``mboa serve`` on the SQLite file ``db_path``, or on the store URL ``storage`` if given; HTTP on
-    ``http_port`` (default a free port), Zenoh on ``zenoh_endpoint`` (default none: ``--no-zenoh``).
-    Returns once /healthz answers."""
+    ``http_port`` (default a free port), Zenoh on ``zenoh_endpoint`` (default none: ``--no-zenoh``), and
+    ``extra_args`` on its command line (a token file, limits). Returns once /healthz answers."""
     port = http_port or free_port()
     zenoh_flags = ["--zenoh-listen", zenoh_endpoint] if zenoh_endpoint else ["--no-zenoh"]
     process = subprocess.Popen(
@@ -107,6 +108,7 @@ def start_server(
             "--http",
             f"127.0.0.1:{port}",
             *zenoh_flags,
+            *extra_args,
         ],
         cwd=ROOT,
         stdout=subprocess.DEVNULL,
@@ -157,18 +159,33 @@ def stopped_at_exit(start_one: Callable[..., RunningServer]) -> Iterator[Callabl
 
 @pytest.fixture
 def server_factory(tmp_path):
-    """start(db_name="mboa.db", zenoh_endpoint=None, http_port=None) -> RunningServer; every server
-    started is stopped at the end. Pass ``zenoh_endpoint=free_zenoh_endpoint()`` to serve Zenoh too."""
+    """start(db_name="mboa.db", zenoh_endpoint=None, http_port=None, extra_args=()) -> RunningServer; every
+    server started is stopped at the end. Pass ``zenoh_endpoint=free_zenoh_endpoint()`` to serve Zenoh too,
+    and ``extra_args`` for more of ``mboa serve``'s options."""
 
     def start(
-        db_name: str = "mboa.db", zenoh_endpoint: str | None = None, http_port: int | None = None
+        db_name: str = "mboa.db",
+        zenoh_endpoint: str | None = None,
+        http_port: int | None = None,
+        extra_args: tuple[str, ...] = (),
     ) -> RunningServer:
         return start_server(
-            tmp_path / db_name, tmp_path / "server.log", zenoh_endpoint=zenoh_endpoint, http_port=http_port
+            tmp_path / db_name,
+            tmp_path / "server.log",
+            zenoh_endpoint=zenoh_endpoint,
+            http_port=http_port,
+            extra_args=tuple(extra_args),
         )
 
     with stopped_at_exit(start) as start_kept:
         yield start_kept
+
+
+@pytest.fixture
+def serve(server_factory):
+    """serve(*flags) -> RunningServer: ``mboa serve --no-zenoh *flags`` (a token file, limits); stopped at
+    the end of the test."""
+    return lambda *flags, **kwargs: server_factory(extra_args=flags, **kwargs)
 
 
 @pytest.fixture

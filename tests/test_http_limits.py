@@ -23,18 +23,11 @@ import pytest
 from mboa.client.schema import StudySpec, Trajectory
 from mboa.client.wire import decode_trajectory, encode_tell
 from mboa.sims.cartpole import preset
-from tests.conftest import episode, small_spec, stopped_at_exit, trajectory_rows
-from tests.test_http_security import ask, create, start_serve, tell_body, trials
+from tests.conftest import episode, small_spec, trajectory_rows
+from tests.test_http_security import ask, create, tell_body, trials
 
 JSON = {"content-type": "application/json"}
 BINARY = {"content-type": "application/octet-stream"}
-
-
-@pytest.fixture
-def serve(tmp_path):
-    """serve(*flags) -> RunningServer: ``mboa serve --no-zenoh *flags``; stopped at the end of the test."""
-    with stopped_at_exit(lambda *flags: start_serve(tmp_path, *flags)) as start:
-        yield start
 
 
 def short_spec(name: str = "pole", horizon: int = 5) -> StudySpec:

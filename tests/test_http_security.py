@@ -5,11 +5,8 @@ missing and wrong tokens and roles are each refused and change nothing; /docs lo
 from __future__ import annotations
 
 import json
-import os
 import re
 import secrets
-import subprocess
-import sys
 from dataclasses import dataclass
 from html.parser import HTMLParser
 from pathlib import Path
@@ -21,52 +18,12 @@ import pytest
 
 from mboa.client.wire import encode_tell
 from tests.conftest import (
-    ROOT,
-    RunningServer,
     episode,
-    free_port,
     small_spec,
-    stopped_at_exit,
     trajectory_rows,
-    wait_until_healthy,
 )
 
 JSON = {"content-type": "application/json"}
-
-
-def start_serve(tmp_path: Path, *flags: str, db_name: str = "mboa.db") -> RunningServer:
-    """``mboa serve`` with extra command-line ``flags`` (a token file, limits) on a free loopback port,
-    HTTP only; returns once /healthz answers."""
-    port = free_port()
-    db_path, log_path = tmp_path / db_name, tmp_path / "server.log"
-    process = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "mboa",
-            "serve",
-            "--storage",
-            f"sqlite:///{db_path}",
-            "--http",
-            f"127.0.0.1:{port}",
-            "--no-zenoh",
-            *flags,
-        ],
-        cwd=ROOT,
-        stdout=subprocess.DEVNULL,
-        stderr=open(log_path, "a"),
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )
-    url = f"http://127.0.0.1:{port}"
-    wait_until_healthy(url, process, log_path)
-    return RunningServer(url, process, db_path, log_path)
-
-
-@pytest.fixture
-def serve(tmp_path):
-    """serve(*flags) -> RunningServer: ``mboa serve --no-zenoh *flags``; stopped at the end of the test."""
-    with stopped_at_exit(lambda *flags, **kwargs: start_serve(tmp_path, *flags, **kwargs)) as start:
-        yield start
 
 
 @dataclass
