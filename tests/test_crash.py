@@ -134,6 +134,7 @@ def test_every_acknowledged_tell_survives_random_kills_of_the_server(kind, tmp_p
             "lost_episodes": len(lost),
             "failed_trials": sum(t.state == "failed" for t in trials),  # leases that ran out in an outage
             "abandoned_trials": sum(t.state == "abandoned" for t in trials),
+            "tells_by_worker": {worker_id: len(told(tmp_path, worker_id)) for worker_id in ids},
             "waits": sum(log.count("waiting for the MBOA server") for log in logs.values()),
             "seconds": round(elapsed, 1),
             "restart_seconds": round(restarts, 1),  # from the kill's downtime to /healthz answering
