@@ -27,7 +27,7 @@ from mboa.client.study import (
     raise_for_error,
     token_from_environment,
 )
-from mboa.client.wire import encode_tell
+from mboa.client.wire import decode_trajectory, encode_tell
 
 BINARY = "application/octet-stream"
 
@@ -117,6 +117,8 @@ class HTTPTransport:
             # A trajectory travels in the binary form (mboa.client.wire): 8 bytes a value, read without parsing.
             binary = encode_tell(body.return_, body.trajectory, body.secret)
             return self.send(method, path, content=binary, idempotent=idempotent)
+        if operation == "trajectory":  # read in the binary form too, and decoded to the same Trajectory
+            return self.send(method, path, accept_binary=True)
         json = None if body is None else body.model_dump(mode="json", by_alias=True)
         return self.send(method, path, json=json, params=params, idempotent=idempotent)
 
@@ -129,11 +131,15 @@ class HTTPTransport:
         params: dict | None = None,
         idempotent: bool = True,
         content: bytes | None = None,
+        accept_binary: bool = False,
     ) -> Any:
         """One HTTP request with the retry rules of the module docstring; the decoded JSON reply. ``content``
-        is a binary body (``application/octet-stream``) instead of ``json``."""
+        is a binary body (``application/octet-stream``) instead of ``json``; with ``accept_binary`` a binary
+        reply (a trajectory) is decoded to its :class:`Trajectory`."""
         retrying = Retrying(self.endpoint, self.retry_seconds, self.retries)
-        headers = None if content is None else {"Content-Type": BINARY}
+        headers = {} if content is None else {"Content-Type": BINARY}
+        if accept_binary:
+            headers["Accept"] = f"{BINARY}, application/json;q=0.5"
         while True:
             try:
                 response = self._http.request(
@@ -163,6 +169,8 @@ class HTTPTransport:
             except (ValueError, AttributeError):
                 detail, code = response.text, None
             raise_for_error(response.status_code, code, detail)
+        if accept_binary and response.headers.get("content-type", "").startswith(BINARY):
+            return decode_trajectory(response.content)
         return response.json()
 
     def _wait(self, retrying: Retrying, error: Exception, may_have_arrived: bool) -> None:
