@@ -181,6 +181,19 @@ def server_factory(tmp_path):
         yield start_kept
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _private_state_home(tmp_path_factory):
+    """Workers' default spools (``mboa worker`` without ``--spool``) under a test directory, not the home of
+    whoever runs the tests."""
+    previous = os.environ.get("XDG_STATE_HOME")
+    os.environ["XDG_STATE_HOME"] = str(tmp_path_factory.mktemp("state"))
+    yield
+    if previous is None:
+        os.environ.pop("XDG_STATE_HOME", None)
+    else:
+        os.environ["XDG_STATE_HOME"] = previous
+
+
 @pytest.fixture
 def serve(server_factory):
     """serve(*flags) -> RunningServer: ``mboa serve --no-zenoh *flags`` (a token file, limits); stopped at
