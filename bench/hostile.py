@@ -2,7 +2,8 @@
 whether it stays up.
 
 Every case starts its own ``mboa serve`` (HTTP and Zenoh on free loopback ports, SQLite in a temporary
-directory), samples the server's RSS every 10 ms (psutil) while the case runs, and afterwards checks that
+directory), samples the server's RSS, and the PSS of it with its child processes (the JSON parsers), every
+10 ms (psutil) while the case runs, and afterwards checks that
 the process is alive and answers ``/healthz``. The cases, as a hostile client would send them:
 
 - ``json-60mb``: a 60 MB JSON tell (under the 64 MiB request limit) to a cart-pole BOA study;
@@ -53,7 +54,7 @@ from pathlib import Path  # noqa: E402
 import httpx  # noqa: E402
 import numpy as np  # noqa: E402
 
-from mboa.bench.soak import command_line, machine_line, write_section  # noqa: E402
+from mboa.bench.soak import command_line, machine_line, tree_memory, write_section  # noqa: E402
 
 MODULE = "mboa.bench.hostile"
 TIMEOUT = 300.0  # seconds for one hostile request
@@ -67,7 +68,8 @@ class Server:
     port: int
     process: subprocess.Popen
     log_path: Path
-    rss: list[int] = field(default_factory=list)
+    rss: list[int] = field(default_factory=list)  # the server process's
+    pss: list[int] = field(default_factory=list)  # the server's with its child processes (JSON parsers)
 
     @property
     def http(self) -> httpx.Client:
@@ -112,7 +114,9 @@ def sampling_rss(server: Server, every: float = 0.01):
     def sample() -> None:
         while not stop.is_set():
             try:
-                server.rss.append(process.memory_info().rss)
+                rss, pss = tree_memory(process)
+                server.rss.append(rss)
+                server.pss.append(pss)
             except psutil.Error:
                 return  # the process is gone
             stop.wait(every)
@@ -751,6 +755,7 @@ class Row:
     seconds: float
     base_rss: int
     peak_rss: int
+    peak_pss: int
     up: bool
 
 
@@ -769,20 +774,20 @@ def run_case(workdir: Path, key: str) -> Row:
         up = server.alive()
         if not up:
             outcome.note += f" server log: {server.log_path.read_text(errors='replace')[-300:]!r}"
-    return Row(title, outcome, seconds, base, max(server.rss, default=0), up)
+    return Row(title, outcome, seconds, base, max(server.rss, default=0), max(server.pss, default=0), up)
 
 
 def table(rows: list[Row]) -> str:
     lines = [
         "| case | request | reply (status code) | case time [s] | server RSS at start / peak [MB] | "
-        "server up after | notes |",
-        "|---|---|---|---|---|---|---|",
+        "peak PSS with its parser processes [MB] | server up after | notes |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for row in rows:
         o = row.outcome
         lines.append(
             f"| {row.case} | {o.request} | {o.reply} | {row.seconds:.1f} | {mb(row.base_rss)} / "
-            f"{mb(row.peak_rss)} | {'yes' if row.up else '**NO**'} | {o.note} |"
+            f"{mb(row.peak_rss)} | {mb(row.peak_pss)} | {'yes' if row.up else '**NO**'} | {o.note} |"
         )
     return "\n".join(lines)
 
@@ -801,8 +806,12 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="mboa-hostile-") as tmp:
         for key in keys:
             row = run_case(Path(tmp), key)
-            print(f"{key}: {row.outcome.reply} ({row.seconds:.1f} s, peak {mb(row.peak_rss)} MB, up {row.up})",
-                  file=sys.stderr, flush=True)  # fmt: skip
+            peaks = f"peak {mb(row.peak_rss)} MB, PSS {mb(row.peak_pss)} MB"
+            print(
+                f"{key}: {row.outcome.reply} ({row.seconds:.1f} s, {peaks}, up {row.up})",
+                file=sys.stderr,
+                flush=True,
+            )
             rows.append(row)
     text = "\n".join(
         [
@@ -810,8 +819,9 @@ def main(argv: list[str] | None = None) -> int:
             "",
             f"Command: `{command_line(MODULE, argv)}`",
             "",
-            "Each case on a freshly started server (HTTP and Zenoh on loopback, SQLite); its RSS sampled every "
-            "10 ms while the case ran; afterwards, whether the process was alive and answered /healthz.",
+            "Each case on a freshly started server (HTTP and Zenoh on loopback, SQLite); its RSS, and the PSS "
+            "of it with its child processes (JSON parsers; PSS counts a page they share once), sampled every 10 ms "
+            "while the case ran; afterwards, whether the process was alive and answered /healthz.",
             "",
             table(rows),
             "",

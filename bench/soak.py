@@ -13,11 +13,13 @@ One ``mboa serve`` process (HTTP and Zenoh on free loopback ports, SQLite in a t
 
 ``--http-workers`` and ``--zenoh-workers`` threads (each with its own client from ``mboa.client.connect``;
 in a few worker processes, so that the load generator is not one GIL) run ask/tell loops for ``--seconds``.
-This process meanwhile samples the server's RSS every second (psutil) and times ``/healthz`` and a study
-read every 100 ms. Measured: errors of every kind, the longest time a worker went without completing a round
-trip (a deadlock shows as a worker stuck until the end), asks and tells per second, the RSS over time and
-its slope over the second half ("flat after warm-up"), the p50/p99/max of ``/healthz`` and of the read, and
-that every acknowledged tell is in the server's counts at the end.
+This process meanwhile samples the server's RSS (and the PSS of it with its child processes, the JSON
+parsers) every second (psutil) and
+times ``/healthz`` and a study read every 100 ms. Measured: errors of every kind, the longest time a worker
+went without completing a round trip (a deadlock shows as a worker stuck until the end), asks and tells per
+second, the RSS over time and its slope over the second half ("flat after warm-up"), the p50/p99/max of
+``/healthz`` and of the read, the server's CPU share, and that every acknowledged tell is in the server's
+counts at the end.
 
     python -m mboa.bench.soak --seconds 60 --http-workers 64 --zenoh-workers 16 --out docs/results/reliability.md
 """
@@ -31,6 +33,7 @@ for _variable in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_variable, "1")
 
 import argparse  # noqa: E402
+import contextlib  # noqa: E402
 import multiprocessing  # noqa: E402
 import platform  # noqa: E402
 import re  # noqa: E402
@@ -279,6 +282,29 @@ def worker_process(kind, address, ids, lanes, options, go, results) -> None:
 
 
 # -- sampling the server ----------------------------------------------------------------------------------
+def tree_memory(process) -> tuple[int, int]:
+    """(the RSS of a process, the PSS of it and its child processes together) in bytes. The children (a
+    server's JSON parsing workers) share pages with it; PSS counts each shared page once across them."""
+    import psutil
+
+    rss, total = process.memory_info().rss, process.memory_full_info().pss
+    for child in process.children(recursive=True):
+        with contextlib.suppress(psutil.Error):  # a child that ended meanwhile
+            total += child.memory_full_info().pss
+    return rss, total
+
+
+def tree_cpu(process) -> float:
+    """User + system CPU seconds of a process and of its living child processes."""
+    import psutil
+
+    total = sum(process.cpu_times()[:2])
+    for child in process.children(recursive=True):
+        with contextlib.suppress(psutil.Error):
+            total += sum(child.cpu_times()[:2])
+    return total
+
+
 def sample_server(
     pid: int, url: str, read_path: str, stop: threading.Event, out: dict
 ) -> list[threading.Thread]:
@@ -287,17 +313,17 @@ def sample_server(
 
     process = psutil.Process(pid)
     out.update(rss=[], health=[], read=[], health_errors=[], t0=time.monotonic())
-    out["cpu0"], out["machine0"] = sum(process.cpu_times()[:2]), psutil.cpu_times()
+    out["cpu0"], out["machine0"] = tree_cpu(process), psutil.cpu_times()
 
     def rss() -> None:
         while not stop.is_set():
             try:
-                out["rss"].append((time.monotonic() - out["t0"], process.memory_info().rss))
+                out["rss"].append((time.monotonic() - out["t0"], *tree_memory(process)))
             except psutil.Error as error:
                 out["health_errors"].append(f"rss: {error}")
             stop.wait(RSS_EVERY)
         try:  # the server's CPU time over the run, and the machine's busy share
-            out["cpu"] = sum(process.cpu_times()[:2]) - out["cpu0"]
+            out["cpu"] = tree_cpu(process) - out["cpu0"]
             now, before = psutil.cpu_times(), out["machine0"]
             busy = sum(now) - now.idle - (sum(before) - before.idle)
             out["machine_busy"] = busy / max(sum(now) - sum(before), 1e-9)
@@ -327,8 +353,8 @@ def sample_server(
 
 def rss_slope(samples: list[tuple[float, int]]) -> tuple[float, float]:
     """(slope in MB per minute over the second half of the samples, the same over the whole run)."""
-    times = np.array([t for t, _ in samples]) / 60
-    mb = np.array([r for _, r in samples]) / 2**20
+    times = np.array([sample[0] for sample in samples]) / 60
+    mb = np.array([sample[1] for sample in samples]) / 2**20
     half = len(samples) // 2
     second = np.polyfit(times[half:], mb[half:], 1)[0] if len(samples) - half >= 3 else float("nan")
     whole = np.polyfit(times, mb, 1)[0] if len(samples) >= 3 else float("nan")
@@ -464,7 +490,8 @@ def report(args, result, argv) -> str:
     mboa = [s for s in summaries if s["worker"].endswith("-mboa")]
     rss = samples.get("rss", [])
     slope_second, slope_whole = rss_slope(rss) if rss else (float("nan"), float("nan"))
-    rss_mb = [r / 2**20 for _, r in rss]
+    rss_mb = [sample[1] / 2**20 for sample in rss]
+    pss_mb = [sample[2] / 2**20 for sample in rss]
     health, read = samples.get("health", []), samples.get("read", [])
     longest_gap = max((s["longest_gap"] for s in summaries), default=float("nan"))
     seconds = result["elapsed"]
@@ -506,7 +533,8 @@ def report(args, result, argv) -> str:
         f"| MBOA trials told | {sum(s['tells'] for s in mboa)} |",
         f"| asks + tells per second, all workers | {(sum(s['asks'] for s in summaries) + total_tells) / seconds:.0f} |",
         f"| studies at the end | {result['studies']} |",
-        f"| server RSS: start / peak / end | {rss_mb[0]:.0f} / {max(rss_mb):.0f} / {rss_mb[-1]:.0f} MB |"
+        f"| server RSS: start / peak / end (PSS with its parser processes: peak) | {rss_mb[0]:.0f} / "
+        f"{max(rss_mb):.0f} / {rss_mb[-1]:.0f} MB ({max(pss_mb):.0f} MB) |"
         if rss_mb
         else "| server RSS | not sampled |",
         f"| RSS slope, second half (whole run) | {slope_second:+.1f} MB/min ({slope_whole:+.1f} MB/min); "
@@ -516,7 +544,7 @@ def report(args, result, argv) -> str:
         f"{max(health, default=float('nan')) * 1e3:.1f} ms |",
         f"| GET the MBOA study p50 / p99 / max ({len(read)} samples) | {percentile_ms(read, 50):.1f} / "
         f"{percentile_ms(read, 99):.1f} / {max(read, default=float('nan')) * 1e3:.1f} ms |",
-        f"| server CPU (100% = one core) / machine busy | {server_cpu * 100:.0f}% / "
+        f"| server CPU, with its child processes (100% = one core) / machine busy | {server_cpu * 100:.0f}% / "
         f"{samples.get('machine_busy', float('nan')) * 100:.0f}% of {os.cpu_count()} cores |",
         f"| server up at the end; errors in its log | {'yes' if result['up'] else 'NO'}; {result['log_errors']} |",
         "",
