@@ -9,8 +9,9 @@ for bookkeeping and store writes, never for an ask's computation (Algorithm 2, s
 rollouts of eq. 11, the GP fit of eq. 15-16 and DIRECT over expected improvement, eq. 5-6). So summaries,
 trial reads, heartbeats, fails and tells never wait behind an ask's computation.
 
-Batched asks. Asks of one study are queued; one job of the ask executor serves the queue in *batches*:
-every ask waiting when a batch starts joins it. A batch is computed in three steps:
+Batched asks. Asks of one study are queued; a job of the ask executor serves one *batch* of the queue (every
+ask waiting when the batch starts joins it) and, if more have arrived, queues the next batch's job behind
+the other studies' jobs, so that studies take turns on the ask threads. A batch is computed in three steps:
 
 1. under the lock: expire leases, refuse the asks the ``max_trials`` budget has no room for, reserve the
    next trial ids, and take a snapshot of the optimizer (or the suggestion computed ahead after the last
@@ -559,17 +560,26 @@ class Studies:
         return max(1, math.ceil(state.last_ask_seconds * max(len(state.pending), 1) / 4))
 
     def _serve_queue(self, state: StudyState) -> None:
-        """Serve the study's queued asks batch after batch, until the queue is empty."""
-        while True:
-            with state.queue_lock:
-                batch, state.pending = state.pending, []
-                if not batch:
-                    state.serving = False
-                    return
-            try:
-                self._serve(state, batch)
-            except BaseException as error:  # every ask of the batch is answered, whatever happens
-                self._answer([(p, error) for p in batch if not p.future.done()], state)
+        """Serve one batch of the study's queued asks, then, if more are queued, go to the back of the ask
+        executor's queue: studies take turns, so a study whose workers keep asking never holds a thread
+        while other studies' asks wait."""
+        with state.queue_lock:
+            batch, state.pending = state.pending, []
+            if not batch:
+                state.serving = False
+                return
+        try:
+            self._serve(state, batch)
+        except BaseException as error:  # every ask of the batch is answered, whatever happens
+            self._answer([(p, error) for p in batch if not p.future.done()], state)
+        with state.queue_lock:
+            if not state.pending:
+                state.serving = False
+                return
+        try:
+            self._askers.submit(self._serve_queue, state)
+        except RuntimeError as error:  # closed
+            self._fail_queue(state, error)
 
     def _fail_queue(self, state: StudyState, error: BaseException) -> None:
         with state.queue_lock:

@@ -296,3 +296,25 @@ def test_an_ask_that_waits_for_its_own_prefetch_lets_it_run(made):
     with ThreadPoolExecutor(4) as pool:
         trials = list(pool.map(lambda k: studies.ask("p", worker_id=f"w{k}"), range(4)))
     assert sorted(t.id for t in trials) == [3, 4, 5, 6]
+
+
+def test_studies_take_turns_on_the_ask_threads(made):
+    """A study whose asks keep coming serves one batch, then goes to the back of the ask threads' queue: an
+    ask of another study that arrived meanwhile is answered before the busy study's next batch."""
+    studies = made(ask_threads=1, prefetch=False)
+    for name in ("a", "b"):
+        studies.create(small_spec(name))
+        complete(studies, 2, name)
+    gate = threading.Event()
+    studies.get("a").optimizer.checkpoint = gate.wait
+    first = studies.ask_future("a")
+    while not studies.get("a").computing:
+        time.sleep(0.001)
+    order: list[str] = []
+    second = studies.ask_future("a")  # a's next batch
+    other = studies.ask_future("b")
+    second.add_done_callback(lambda _: order.append("a"))
+    other.add_done_callback(lambda _: order.append("b"))
+    gate.set()
+    first.result(), second.result(), other.result()
+    assert order == ["b", "a"]

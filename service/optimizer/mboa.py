@@ -305,7 +305,9 @@ class Optimizer:
         episode = episode_from(trajectory)
         if self.model_based and episode is None:
             raise ValueError("an mboa study needs the trajectory of every episode")
-        self._observations.append(Observation(self.policy.check_theta(theta).copy(), float(value), episode))
+        # BOA uses returns only: its trajectories stay in the store, not here.
+        kept = episode if self.model_based else None
+        self._observations.append(Observation(self.policy.check_theta(theta).copy(), float(value), kept))
 
     def tell(self, key: int, value: float, trajectory: Trajectory | EpisodeData | None = None) -> None:
         """Complete the running trial ``key`` with its return and trajectory."""
