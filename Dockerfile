@@ -14,9 +14,12 @@ COPY sims ./sims
 COPY bench ./bench
 RUN pip install --no-cache-dir '.[server]' && rm -rf /src
 
-RUN useradd --create-home --uid 10001 mboa && mkdir /data && chown mboa /data
+# /data: the store; ~/.local/state: the workers' spools of unacknowledged tells (volumes in compose).
+RUN useradd --create-home --uid 10001 mboa && mkdir /data && chown mboa /data \
+    && mkdir -p /home/mboa/.local/state && chown -R mboa /home/mboa/.local
 USER mboa
 WORKDIR /home/mboa
 EXPOSE 8080
 ENTRYPOINT ["mboa"]
+# Serving 0.0.0.0 needs a token file (MBOA_TOKEN_FILE, or --token-file), or an explicit --insecure-no-auth.
 CMD ["serve", "--storage", "sqlite:////data/mboa.db", "--http", "0.0.0.0:8080"]

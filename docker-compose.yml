@@ -5,8 +5,13 @@
 #
 # Workers reach the server through the router (Zenoh); the server also serves HTTP on port 8080, with
 # its studies in the named volume mboa-data. A worker's liveliness token tells the server at once when it
-# is gone, and its running trial is handed to the next ask. tests/test_compose.py runs these same commands
-# as processes (there is no container engine on the CI machines).
+# is gone, and its running trial is handed to the next ask; its unacknowledged tells wait in the named
+# volume mboa-spool. tests/test_compose.py runs these same commands as processes (there is no container
+# engine on the CI machines).
+#
+# This file is for one machine: the router and the server's HTTP port are published on the host's
+# loopback only, and nothing is authenticated. For a network, use the secured router of deploy/zenoh and a
+# token file (docs/security.md).
 
 x-worker: &worker
   image: mboa:latest
@@ -14,6 +19,8 @@ x-worker: &worker
   depends_on:
     server:
       condition: service_healthy
+  volumes:
+    - mboa-spool:/home/mboa/.local/state
 
 services:
   zenohd:
@@ -21,7 +28,7 @@ services:
     restart: unless-stopped
     command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
     ports:
-      - "7447:7447"
+      - "127.0.0.1:7447:7447"
 
   server:
     build: .
@@ -37,8 +44,11 @@ services:
       - 0.0.0.0:8080
       - --zenoh-connect
       - tcp/zenohd:7447
+      # 0.0.0.0 and zenohd inside the compose network only: the ports are published on the host's
+      # loopback. To expose them, give a token file instead (--token-file; docs/security.md).
+      - --insecure-no-auth
     ports:
-      - "8080:8080"
+      - "127.0.0.1:8080:8080"
     volumes:
       - mboa-data:/data
     healthcheck:
@@ -73,3 +83,4 @@ services:
 
 volumes:
   mboa-data:
+  mboa-spool:

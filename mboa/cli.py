@@ -173,10 +173,12 @@ def _authenticator(args: argparse.Namespace):
 
 
 def _exposed(args: argparse.Namespace, host: str) -> list[str]:
-    """What this server would serve on a non-loopback address: ["HTTP on 0.0.0.0", "Zenoh on tcp/..."]."""
+    """What this server would serve on a non-loopback address: ["HTTP on 0.0.0.0", "Zenoh on tcp/...",
+    "Zenoh via tcp/router:7447"] (a router elsewhere passes on the queries of whoever reaches it)."""
     exposed = [] if _is_loopback(host) else [f"HTTP on {host}"]
     if not args.no_zenoh:
         exposed += [f"Zenoh on {e}" for e in args.zenoh_listen if not _is_loopback(_endpoint_host(e))]
+        exposed += [f"Zenoh via {e}" for e in args.zenoh_connect if not _is_loopback(_endpoint_host(e))]
     return exposed
 
 

@@ -96,7 +96,10 @@ def start_server(
     ``http_port`` (default a free port), Zenoh on ``zenoh_endpoint`` (default none: ``--no-zenoh``), and
     ``extra_args`` on its command line (a token file, limits). Returns once /healthz answers."""
     port = http_port or free_port()
-    zenoh_flags = ["--zenoh-listen", zenoh_endpoint] if zenoh_endpoint else ["--no-zenoh"]
+    if zenoh_endpoint:
+        zenoh_flags = ["--zenoh-listen", zenoh_endpoint]
+    else:  # HTTP only, unless the extra arguments join a Zenoh router
+        zenoh_flags = [] if "--zenoh-connect" in extra_args else ["--no-zenoh"]
     process = subprocess.Popen(
         [
             sys.executable,

@@ -312,6 +312,13 @@ def test_serve_refuses_a_non_loopback_zenoh_listen_without_tokens(tmp_path):
     assert f"refusing to serve Zenoh on {endpoint} without authentication" in result.stderr
 
 
+def test_serve_refuses_to_join_a_remote_zenoh_router_without_tokens(tmp_path):
+    """A router elsewhere passes on the queries of whoever reaches it."""
+    endpoint = "tcp/192.0.2.7:7447"
+    result = refused_serve(tmp_path, "--http", "127.0.0.1:PORT", "--zenoh-connect", endpoint)
+    assert f"refusing to serve Zenoh via {endpoint} without authentication" in result.stderr
+
+
 @pytest.mark.parametrize("via", ["option", "environment"])
 def test_serve_refuses_a_bad_token_file(tmp_path, via):
     path = write(tmp_path / "tokens.json", {"tokens": [entry(role="root")]})

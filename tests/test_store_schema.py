@@ -11,7 +11,7 @@ import threading
 import pytest
 
 from mboa.service.store import SCHEMA_VERSION, SchemaTooNew, open_store
-from tests.conftest import ROOT
+from tests.conftest import ROOT, free_port
 from tests.stores import KINDS, query, store_url
 from tests.test_store import (
     SPEC_JSON,
@@ -116,7 +116,7 @@ def test_the_server_refuses_to_start_on_a_newer_store(url):
     open_store(url).close()
     set_version(url, SCHEMA_VERSION + 1)
     server = subprocess.run(
-        [sys.executable, "-m", "mboa", "serve", "--storage", url, "--http", "127.0.0.1:0"],
+        [sys.executable, "-m", "mboa", "serve", "--storage", url, "--http", f"127.0.0.1:{free_port()}"],
         cwd=ROOT,
         capture_output=True,
         text=True,

@@ -83,14 +83,16 @@ def test_refused_queries_get_the_http_error_reply_and_change_nothing(zenoh_serve
     trial = study.ask(worker_id="w1")
     ret, trajectory = episode(spec, trial.theta)
     tell_key = study_key("pole", "trials", trial.id, "tell")
-    good = encode_tell(ret, trajectory)
+    good = encode_tell(ret, trajectory, trial.secret)
     states = np.asarray(trajectory.states)
     narrow = trajectory.model_copy(update={"states": states[:, :3].tolist()})
     nan_states = states.copy()
     nan_states[5, 1] = np.nan
     nan_binary = good.replace(states.astype("<f8").tobytes(), nan_states.astype("<f8").tobytes())
     assert nan_binary != good
-    json_tell = TellRequest(return_=ret, trajectory=trajectory).model_dump_json(by_alias=True)
+    json_tell = TellRequest(return_=ret, trajectory=trajectory, secret=trial.secret).model_dump_json(
+        by_alias=True
+    )
     cases = [
         ("an unknown study", study_key("nope"), None, 404, "not_found"),
         ("an ask on an unknown study", study_key("nope", "ask"), None, 404, "not_found"),
@@ -107,7 +109,13 @@ def test_refused_queries_get_the_http_error_reply_and_change_nothing(zenoh_serve
             "invalid",
         ),
         ("a truncated binary tell", tell_key, good[:-100], 400, "bad_request"),
-        ("states that do not fit the study", tell_key, encode_tell(ret, narrow), 422, "invalid"),
+        (
+            "states that do not fit the study",
+            tell_key,
+            encode_tell(ret, narrow, trial.secret),
+            422,
+            "invalid",
+        ),
         ("a NaN in the binary states", tell_key, nan_binary, 422, "invalid"),
         (
             "a NaN return in a JSON tell",
