@@ -129,9 +129,8 @@ def test_a_second_server_does_not_serve_a_study_the_first_serves_and_says_which_
     assert body["code"] == "conflict"
     assert f"host {socket.gethostname()}, pid {first.process.pid}" in body["detail"]
     assert "another server" in body["detail"]
-    for path in ("ask", "trials"):
-        method = httpx.post if path == "ask" else httpx.get
-        assert method(f"{second.url}/v1/studies/pole/{path}").status_code == 409, path
+    assert httpx.post(f"{second.url}/v1/studies/pole/ask", json={}).status_code == 409
+    assert httpx.get(f"{second.url}/v1/studies/pole/trials").status_code == 409
     created = httpx.post(f"{second.url}/v1/studies", json=spec.model_dump(mode="json"))
     assert created.status_code == 409 and f"pid {first.process.pid}" in created.json()["detail"]
     assert [s["name"] for s in httpx.get(f"{second.url}/v1/studies").json()] == []
