@@ -28,6 +28,7 @@ burst over HTTP or Zenoh.
 
 from __future__ import annotations
 
+import json
 import os
 
 # The optimizer's matrices are small: one BLAS thread per process, as ``mboa serve`` sets it.
@@ -35,7 +36,6 @@ for _variable in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_variable, "1")
 
 import argparse  # noqa: E402
-import json  # noqa: E402
 import platform  # noqa: E402
 import sqlite3  # noqa: E402
 import sys  # noqa: E402
@@ -139,7 +139,7 @@ def build_study(path: Path, n_complete: int, seed: int) -> None:
     for _ in range(n_complete):
         trial = studies.ask(STUDY, worker_id="history")
         ret, trajectory = run_episode(env, policy, trial.theta, rng, spec.model.horizon)
-        studies.tell(STUDY, trial.id, ret, trajectory)
+        studies.tell(STUDY, trial.id, ret, trajectory, secret=json.loads(trial.info_json)["secret"])
     studies.ask(STUDY, worker_id="busy", lease_seconds=3600.0)
     studies.close()
 
@@ -184,12 +184,15 @@ def run(base: Path, workdir: Path, n_workers: int, repeats: int) -> dict:
     bursts = []
     for r in range(repeats):
         studies = restarted(base, workdir, f"burst{r}")
-        busy = studies.trials(STUDY, "running")[0].id
+        busy_trial = studies.trials(STUDY, "running")[0]
+        busy, busy_secret = busy_trial.id, json.loads(busy_trial.info_json)["secret"]
         result = measure_burst(
             lambda worker_id, studies=studies: studies.ask(STUDY, worker_id=worker_id),
             {
                 "summary": lambda studies=studies: studies.summary(STUDY),
-                "heartbeat": lambda studies=studies, busy=busy: studies.heartbeat(STUDY, busy),
+                "heartbeat": lambda studies=studies, busy=busy, secret=busy_secret: studies.heartbeat(
+                    STUDY, busy, secret
+                ),
             },
             n_workers,
         )

@@ -238,6 +238,8 @@ def _worker_thread(kind, address, worker_id, lane, tally, go, stop, options) -> 
 
 def worker_process(kind, address, ids, lanes, options, go, results) -> None:
     """Threads for ``ids`` (one per worker id) on ``address``; puts one summary per thread on ``results``."""
+    if options.get("workers_nice"):  # the load generators give the server the CPU first (see --workers-nice)
+        os.nice(options["workers_nice"])
     go_here, stop = threading.Event(), threading.Event()
     tallies = [Tally() for _ in ids]
     threads = []
@@ -390,6 +392,7 @@ def run(args) -> dict:
                 "steps": args.steps,
                 "cheap_trials": args.cheap_trials,
                 "mboa_trials": args.mboa_trials,
+                "workers_nice": args.workers_nice,
             }
             http_ids = [f"http-{k}" for k in range(args.http_workers)]
             zenoh_ids = [f"zenoh-{k}" for k in range(args.zenoh_workers)]
@@ -499,7 +502,7 @@ def report(args, result, argv) -> str:
     total_tells = sum(s["tells"] for s in summaries)
     error_total = sum(errors.values()) + len(samples.get("health_errors", []))
     lines = [
-        "## Soak",
+        "## Soak" + (f", the load generators at nice {args.workers_nice}" if args.workers_nice else ""),
         "",
         f"Command: `{command_line(MODULE, argv)}`",
         "",
@@ -507,7 +510,13 @@ def report(args, result, argv) -> str:
         f"for {seconds:g} s, each a thread with its own client, {args.threads_per_process} to a worker process. "
         f"Cheap BOA studies ({args.lanes} lanes, {args.cheap_trials} trials a study, every tell with a "
         f"{args.steps}-step trajectory, asks inside the initial design); one MBOA cart-pole study (acquisition "
-        f"budget 60, {args.mboa_trials} trials a study) worked by {len(mboa)} of the workers with real episodes.",
+        f"budget 60, {args.mboa_trials} trials a study) worked by {len(mboa)} of the workers with real episodes."
+        + (
+            f" The worker processes run at nice {args.workers_nice}: on this machine they share the server's two "
+            "cores, where a deployment's workers run on machines of their own."
+            if args.workers_nice
+            else ""
+        ),
         "",
         "| transport | workers | asks | tells | tells / s | ask p50 [ms] | ask p99 [ms] | tell p50 [ms] | "
         "tell p99 [ms] |",
@@ -577,13 +586,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--mboa-trials", type=int, default=40)
     parser.add_argument("--mboa-workers", type=int, default=1, choices=(0, 1), help="1: one per transport")
     parser.add_argument("--warm-seconds", type=float, default=5.0)
+    parser.add_argument(
+        "--workers-nice",
+        type=int,
+        default=0,
+        help="run the load generators' processes at this nice value: they share the server's cores here, "
+        "where a deployment's workers run on machines of their own",
+    )
     parser.add_argument("--out", metavar="FILE", help="write the section to this Markdown file")
     args = parser.parse_args(argv)
     result = run(args)
     text = report(args, result, argv)
     print(text)
     if args.out:
-        write_section(args.out, "soak", text)
+        write_section(args.out, "soak" if not args.workers_nice else f"soak-nice-{args.workers_nice}", text)
     return 0
 
 
