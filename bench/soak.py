@@ -502,7 +502,9 @@ def report(args, result, argv) -> str:
     total_tells = sum(s["tells"] for s in summaries)
     error_total = sum(errors.values()) + len(samples.get("health_errors", []))
     lines = [
-        "## Soak" + (f", the load generators at nice {args.workers_nice}" if args.workers_nice else ""),
+        "## Soak"
+        + (f", the load generators at nice {args.workers_nice}" if args.workers_nice else "")
+        + ("" if args.mboa_workers else ", without the MBOA study"),
         "",
         f"Command: `{command_line(MODULE, argv)}`",
         "",
@@ -599,7 +601,12 @@ def main(argv: list[str] | None = None) -> int:
     text = report(args, result, argv)
     print(text)
     if args.out:
-        write_section(args.out, "soak" if not args.workers_nice else f"soak-nice-{args.workers_nice}", text)
+        key = (
+            "soak"
+            + (f"-nice-{args.workers_nice}" if args.workers_nice else "")
+            + ("" if args.mboa_workers else "-boa")
+        )
+        write_section(args.out, key, text)
     return 0
 
 
