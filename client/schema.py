@@ -331,11 +331,14 @@ def check_trajectory_fits(spec: StudySpec, trajectory: Trajectory) -> None:
         raise ValueError(
             f"trajectory.actions rows have {len(trajectory.actions[0])} values; the study's actions have {A}"
         )
-    if len(trajectory.rewards) > spec.episode_steps:
+    check_episode_steps(spec, len(trajectory.rewards))
+
+
+def check_episode_steps(spec: StudySpec, steps: int) -> None:
+    """Raise ValueError when an episode of ``steps`` steps is longer than the study's episodes may be."""
+    if steps > spec.episode_steps:
         bound = "model.horizon" if spec.model is not None else "max_episode_steps"
-        raise ValueError(
-            f"trajectory has {len(trajectory.rewards)} steps; the study's {bound} is {spec.episode_steps}"
-        )
+        raise ValueError(f"trajectory has {steps} steps; the study's {bound} is {spec.episode_steps}")
 
 
 def compile_model_features(spec: StudySpec) -> tuple[FeatureSet, FeatureSet, FeatureSet]:

@@ -59,6 +59,7 @@ from mboa.client.schema import (
     StudyView,
     Trajectory,
     Trial,
+    check_episode_steps,
     check_trajectory_fits,
 )
 from mboa.service.auth import Forbidden, Unauthorized
@@ -262,6 +263,12 @@ def content_hash(value: float, arrays: tuple[np.ndarray, ...] | None, terminated
             digest.update(np.ascontiguousarray(array, dtype="<f8").tobytes())
         digest.update(b"T" if terminated else b"F")
     return digest.hexdigest()
+
+
+def check_lease(lease_seconds: float) -> None:
+    """Refuse (InvalidRequest) a lease under ``MIN_LEASE_SECONDS`` (or not a number)."""
+    if not lease_seconds >= MIN_LEASE_SECONDS:
+        raise InvalidRequest(f"lease_seconds: at least {MIN_LEASE_SECONDS} s, got {lease_seconds}")
 
 
 def new_secret() -> str:
@@ -517,8 +524,7 @@ class Studies:
             Resolves to the running trial, or raises what :meth:`ask` would.
         """
         state = self.get(name)
-        if not lease_seconds >= MIN_LEASE_SECONDS:
-            raise InvalidRequest(f"lease_seconds: at least {MIN_LEASE_SECONDS} s, got {lease_seconds}")
+        check_lease(lease_seconds)
         pending = PendingAsk(worker_id, lease_seconds, request_id)
         with state.queue_lock:
             if request_id is not None:
@@ -791,8 +797,7 @@ class Studies:
         """A running trial with a theta the user chose (e.g. a hand-designed controller), told like any other.
         A request id already used in this study returns that trial, as for :meth:`ask`."""
         state = self.get(name)
-        if not lease_seconds >= MIN_LEASE_SECONDS:
-            raise InvalidRequest(f"lease_seconds: at least {MIN_LEASE_SECONDS} s, got {lease_seconds}")
+        check_lease(lease_seconds)
         theta = np.asarray(theta, dtype=float)
         if theta.shape != (state.spec.n_params,):
             raise InvalidRequest(
@@ -854,10 +859,10 @@ class Studies:
 
     def check_tell_steps(self, name: str, steps: int) -> None:
         """Refuse (InvalidRequest) a tell of more steps than the study's episodes have, before it is read."""
-        spec = self.get(name).spec
-        if steps > spec.episode_steps:
-            bound = "model.horizon" if spec.model is not None else "max_episode_steps"
-            raise InvalidRequest(f"trajectory has {steps} steps; the study's {bound} is {spec.episode_steps}")
+        try:
+            check_episode_steps(self.get(name).spec, steps)
+        except ValueError as error:
+            raise InvalidRequest(str(error)) from None
 
     def tell(
         self,

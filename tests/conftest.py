@@ -91,10 +91,12 @@ def start_server(
     zenoh_endpoint: str | None = None,
     http_port: int | None = None,
     extra_args: tuple[str, ...] = (),
+    http_host: str = "127.0.0.1",
 ) -> RunningServer:
     """``mboa serve`` on the SQLite file ``db_path``, or on the store URL ``storage`` if given; HTTP on
-    ``http_port`` (default a free port), Zenoh on ``zenoh_endpoint`` (default none: ``--no-zenoh``), and
-    ``extra_args`` on its command line (a token file, limits). Returns once /healthz answers."""
+    ``http_host`` (reached on 127.0.0.1 either way) and ``http_port`` (default a free port), Zenoh on
+    ``zenoh_endpoint`` (default none: ``--no-zenoh``), and ``extra_args`` on its command line (a token file,
+    limits); without the runner's MBOA_TOKEN_FILE and MBOA_TOKEN. Returns once /healthz answers."""
     port = http_port or free_port()
     if zenoh_endpoint:
         zenoh_flags = ["--zenoh-listen", zenoh_endpoint]
@@ -109,14 +111,17 @@ def start_server(
             "--storage",
             storage or f"sqlite:///{db_path}",
             "--http",
-            f"127.0.0.1:{port}",
+            f"{http_host}:{port}",
             *zenoh_flags,
             *extra_args,
         ],
         cwd=ROOT,
         stdout=subprocess.DEVNULL,
         stderr=open(log_path, "a"),
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        env={
+            **{k: v for k, v in os.environ.items() if k not in ("MBOA_TOKEN_FILE", "MBOA_TOKEN")},
+            "PYTHONUNBUFFERED": "1",
+        },
     )
     url = f"http://127.0.0.1:{port}"
     wait_until_healthy(url, process, log_path)
@@ -171,6 +176,7 @@ def server_factory(tmp_path):
         zenoh_endpoint: str | None = None,
         http_port: int | None = None,
         extra_args: tuple[str, ...] = (),
+        http_host: str = "127.0.0.1",
     ) -> RunningServer:
         return start_server(
             tmp_path / db_name,
@@ -178,6 +184,7 @@ def server_factory(tmp_path):
             zenoh_endpoint=zenoh_endpoint,
             http_port=http_port,
             extra_args=tuple(extra_args),
+            http_host=http_host,
         )
 
     with stopped_at_exit(start) as start_kept:

@@ -26,7 +26,7 @@ from mboa.service.auth import (
     new_token,
     token_digest,
 )
-from tests.conftest import ROOT, RunningServer, free_port, small_spec, wait_until_healthy
+from tests.conftest import ROOT, free_port, small_spec
 
 ADMIN_TOKEN = new_token()
 WORKER_TOKEN = new_token()
@@ -403,40 +403,18 @@ def test_insecure_no_auth_gets_past_the_refusal(tmp_path):
     assert db.exists()
 
 
-def test_a_wildcard_bind_with_tokens_and_limits(tmp_path):
+def test_a_wildcard_bind_with_tokens_and_limits(tmp_path, server_factory):
     """--http 0.0.0.0 with a token file: loopback Host values accepted, others not; the token required;
     --max-studies reaches the studies."""
     token = new_token()
     path = write(
         tmp_path / "tokens.json", {"tokens": [{"name": "w", "role": "worker", "sha256": token_digest(token)}]}
     )
-    port = free_port()
-    log = tmp_path / "server.log"
-    environment = {k: v for k, v in os.environ.items() if k not in ("MBOA_TOKEN_FILE", "MBOA_TOKEN")}
-    process = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "mboa",
-            "serve",
-            "--storage",
-            f"sqlite:///{tmp_path / 'studies.db'}",
-            "--http",
-            f"0.0.0.0:{port}",
-            "--no-zenoh",
-            "--token-file",
-            path,
-            "--max-studies",
-            "1",
-        ],
-        cwd=ROOT,
-        stdout=subprocess.DEVNULL,
-        stderr=open(log, "a"),
-        env={**environment, "PYTHONUNBUFFERED": "1"},
+    server = server_factory(
+        db_name="studies.db", http_host="0.0.0.0", extra_args=("--token-file", path, "--max-studies", "1")
     )
-    server = RunningServer(f"http://127.0.0.1:{port}", process, tmp_path / "studies.db", log)
+    port = server.url.rsplit(":", 1)[1]
     try:
-        wait_until_healthy(server.url, process, log)
         auth_header = {"authorization": f"Bearer {token}"}
         assert httpx.get(f"{server.url}/v1/studies").status_code == 401
         for host in (f"127.0.0.1:{port}", f"localhost:{port}"):
@@ -455,4 +433,4 @@ def test_a_wildcard_bind_with_tokens_and_limits(tmp_path):
         assert second.status_code == 422 and "holds 1 studies" in second.json()["detail"], second.text
     finally:
         server.stop()
-    assert "accepting the Host headers" in log.read_text()
+    assert "accepting the Host headers" in server.log_path.read_text()
