@@ -96,7 +96,7 @@ def start_server(
     """``mboa serve`` on the SQLite file ``db_path``, or on the store URL ``storage`` if given; HTTP on
     ``http_host`` (reached on 127.0.0.1 either way) and ``http_port`` (default a free port), Zenoh on
     ``zenoh_endpoint`` (default none: ``--no-zenoh``), and ``extra_args`` on its command line (a token file,
-    limits); without the runner's MBOA_TOKEN_FILE and MBOA_TOKEN. Returns once /healthz answers."""
+    limits). Returns once /healthz answers."""
     port = http_port or free_port()
     if zenoh_endpoint:
         zenoh_flags = ["--zenoh-listen", zenoh_endpoint]
@@ -118,10 +118,7 @@ def start_server(
         cwd=ROOT,
         stdout=subprocess.DEVNULL,
         stderr=open(log_path, "a"),
-        env={
-            **{k: v for k, v in os.environ.items() if k not in ("MBOA_TOKEN_FILE", "MBOA_TOKEN")},
-            "PYTHONUNBUFFERED": "1",
-        },
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )
     url = f"http://127.0.0.1:{port}"
     wait_until_healthy(url, process, log_path)
