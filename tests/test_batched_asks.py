@@ -412,14 +412,14 @@ def test_health_and_reads_answer_during_a_burst_of_48_http_asks(server):
     answered yet (before the change, the asks held every thread of the sync routes' pool, so a read
     waited for at least the first ask's computation)."""
     # The first ask of the burst fits the GP from 100 starting points and makes the data version's DIRECT
-    # base search with 60 model rollouts per theta (seconds here, and it slows down with the machine's load
+    # base search with 120 model rollouts per theta (seconds here, and it slows down with the machine's load
     # as the reads do); the others reuse both and only refine, and a model horizon of 200 keeps their
     # rollouts short, so the 48 asks take some seconds.
     spec = preset(name="burst", acquisition={"budget": 400}, gp={"restarts": 100}).model_dump(
         mode="json", by_alias=True
     )
     spec["model"]["horizon"] = 200
-    spec["model"]["rollouts"] = 60
+    spec["model"]["rollouts"] = 120
     with httpx.Client(base_url=server.url, timeout=300) as client:
         assert client.post("/v1/studies", json=spec).status_code == 201
         for k in range(3):
