@@ -131,3 +131,30 @@ def test_fixed_hyperparameters_are_used_as_given():
     hp = s.info.hyperparameters
     assert hp["length_scales"] == [pytest.approx(0.4)]
     assert hp["signal_variance"] == pytest.approx(1e8) and hp["noise_variance"] == pytest.approx(1e4)
+
+
+@pytest.mark.parametrize("algorithm", ["mboa", "boa"])
+def test_a_replica_fed_state_deltas_asks_exactly_what_the_optimizer_asks(algorithm):
+    """The compute processes' protocol: a replica sent only what it lacks (state_since / load_state), with
+    its data version kept between deltas, suggests bit-identical thetas, running trials and requeues included."""
+    original, replica = (
+        Optimizer(small(seed=5, algorithm=algorithm)),
+        Optimizer(small(seed=5, algorithm=algorithm)),
+    )
+    play(original, 4)
+    held = 0
+    env, policy, rng = CartPoleEnv(), Policy(original.spec.policy), np.random.default_rng(1)
+    for step in range(4):
+        replica.load_state(original.state_since(held))
+        held = original.n_complete
+        first, second = original.snapshot().ask_batch([None, None]), replica.ask_batch([None, None])
+        for mine, theirs in zip(first, second, strict=True):
+            assert mine.key == theirs.key
+            np.testing.assert_array_equal(mine.theta, theirs.theta)
+        original.adopt(first)
+        if step == 1:
+            original.abandon(first[1].key)  # requeued: the next ask on both hands it out again
+        ret, trajectory = run_episode(env, policy, first[0].theta, rng, 1000)
+        original.tell(first[0].key, ret, trajectory)
+    with pytest.raises(ValueError, match="continues from"):
+        replica.load_state(original.state_since(0))

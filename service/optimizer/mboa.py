@@ -108,6 +108,18 @@ class Observation:
     episode: EpisodeData | None
 
 
+@dataclass(frozen=True)
+class OptimizerState:
+    """An optimizer's state from its completed trial ``first`` on: the completed trials after it, the running
+    and requeued thetas and the next free key (:meth:`Optimizer.state_since`)."""
+
+    first: int
+    observations: tuple[Observation, ...]
+    running: dict[int, np.ndarray]
+    requeued: list[tuple[int, np.ndarray]]
+    next_key: int
+
+
 def _no_pause() -> None:
     pass
 
@@ -335,6 +347,31 @@ class Optimizer:
         copy._requeued = list(self._requeued)
         copy._data = None if self._data is None else self._data.copy()
         return copy
+
+    def state_since(self, first: int) -> OptimizerState:
+        """What a replica of this optimizer that holds the first ``first`` completed trials lacks (the
+        service's compute processes keep one replica per study and are sent only this)."""
+        if not 0 <= first <= self.n_complete:
+            raise ValueError(f"a replica cannot hold {first} of {self.n_complete} completed trials")
+        return OptimizerState(
+            first,
+            tuple(self._observations[first:]),
+            dict(self._running),
+            list(self._requeued),
+            self._next_key,
+        )
+
+    def load_state(self, state: OptimizerState) -> None:
+        """Reach the state ``state`` describes (see :meth:`state_since`); the data version computed here is
+        kept while the completed trials stay the same, so a replica reuses its steps 1-4 and its memo."""
+        if state.first != self.n_complete:
+            raise ValueError(
+                f"the state continues from {state.first} completed trials; this holds {self.n_complete}"
+            )
+        self._observations.extend(state.observations)
+        self._running = dict(state.running)
+        self._requeued = list(state.requeued)
+        self._next_key = state.next_key
 
     def adopt(self, suggestions: Suggestion | Sequence[Suggestion]) -> None:
         """Take suggestions that a snapshot of this state computed, in the order it computed them.
