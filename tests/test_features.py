@@ -134,7 +134,7 @@ INVALID = [
     "x[0]",
     "s[0]+s[1]",
     "__import__('os')",
-    "s[0]*s[1]*s[2]",
+    "s[0]*s[1]*s[2]*s[3]",  # a product has at most three terms (tests/test_feature_vocabulary.py)
     "||s[0]||",
     "",
     "2",

@@ -132,8 +132,23 @@ def _with_spaces(pair):
 
 # An independent recognizer of the grammar in mboa.client.features' docstring (ASCII, whole string).
 _REF_BASE = r"(?:s'|ds|s|a)\[[0-9]{1,4}\]"
-_REF_TERM = rf"(?:(?:sin|cos)\({_REF_BASE}\)|{_REF_BASE})"
-_REF_FEATURE = re.compile(rf"1|{_REF_TERM}|\|{_REF_TERM}\||{_REF_TERM}\*{_REF_TERM}", re.ASCII)
+_REF_SCALE = r"-?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?"
+_REF_TERM = rf"(?:(?:sin|cos)\((?:{_REF_SCALE}\*)?{_REF_BASE}\)|{_REF_BASE})"
+# At most three terms in a product, a square counting as two: T, T^2, T*T, T*T^2, T^2*T, T*T*T.
+_REF_PRODUCT = (
+    rf"{_REF_TERM}(?:\^2)?|{_REF_TERM}\*{_REF_TERM}(?:\^2)?|{_REF_TERM}\^2\*{_REF_TERM}"
+    rf"|{_REF_TERM}\*{_REF_TERM}\*{_REF_TERM}"
+)
+_REF_FEATURE = re.compile(rf"1|\|{_REF_TERM}\||{_REF_PRODUCT}", re.ASCII)
+_REF_SCALES = re.compile(rf"\(({_REF_SCALE})\*", re.ASCII)
+
+
+def in_reference_vocabulary(compact: str) -> bool:
+    """The grammar, and its one rule on numbers: a scale inside sin or cos is finite and not zero."""
+    if _REF_FEATURE.fullmatch(compact) is None:
+        return False
+    return all(np.isfinite(float(x)) and float(x) != 0.0 for x in _REF_SCALES.findall(compact))
+
 
 # Text near the grammar (its own tokens, Python's, and characters that regular expressions treat specially),
 # mixed with arbitrary text.
@@ -201,7 +216,7 @@ def test_arbitrary_text_is_accepted_only_in_the_vocabulary_and_never_executed(te
             feature = None
     assert events == [], f"parsing {text!r} raised the audit events {events}"
     compact = text.replace(" ", "")
-    in_vocabulary = _REF_FEATURE.fullmatch(compact) is not None
+    in_vocabulary = in_reference_vocabulary(compact)
     assert (feature is not None) == in_vocabulary, (
         f"{text!r}: parsed as {feature}, grammar says {in_vocabulary}"
     )
