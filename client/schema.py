@@ -104,10 +104,14 @@ class PolicySpec(_Strict):
 
 class TerminationRule(_Strict):
     """An episode ends on the step whose reached state has ``value > above`` or ``value < below``; the reward
-    of that step is ``reward`` (in place of the reward model's prediction).
+    of that step is ``reward`` plus, when given, a weighted sum of features of the reached state (in place of
+    the reward model's prediction).
 
     The value is one feature (``feature: "|s[2]|"``) or a weighted sum of features (``feature: ["s[0]",
     "s[0]*s[2]"], weights: [-1, -1]``), e.g. the acrobot's foot height in Gymnasium's cos/sin observation.
+    The reward of the ending step is ``reward + sum_k reward_weights[k] * reward_features[k](s')``, with the
+    features written on ``s`` as the rule's are (``s`` is the reached state here); without
+    ``reward_features`` it is the constant ``reward``.
     """
 
     feature: str | tuple[str, ...]
@@ -115,6 +119,8 @@ class TerminationRule(_Strict):
     above: FiniteFloat | None = None
     below: FiniteFloat | None = None
     reward: FiniteFloat = 0.0
+    reward_features: tuple[str, ...] = Field(default=(), max_length=64)
+    reward_weights: tuple[FiniteFloat, ...] = Field(default=(), max_length=64)
 
     @model_validator(mode="after")
     def _one_bound(self) -> TerminationRule:
@@ -127,6 +133,11 @@ class TerminationRule(_Strict):
                 )
         elif self.weights is not None and len(self.weights) != 1:
             raise ValueError(f"termination rule {self.feature!r}: one feature takes at most one weight")
+        if len(self.reward_weights) != len(self.reward_features):
+            raise ValueError(
+                f"termination rule {self.feature!r}: reward_features has {len(self.reward_features)} "
+                f"features and reward_weights {len(self.reward_weights)} weights; give one weight per feature"
+            )
         return self
 
     @property
@@ -138,11 +149,68 @@ class TerminationRule(_Strict):
         return self.weights if self.weights is not None else (1.0,) * len(self.features)
 
 
+class PeriodicDimension(_Strict):
+    """A state dimension that is an angle: its values are the same modulo ``period``.
+
+    The model of eq. 18 is fitted on the change of this dimension wrapped into [-period/2, period/2) (so a
+    step across the wrap is the small step it is), and a model rollout (eq. 11) wraps the dimension after
+    each step into [low, low + period); ``low`` defaults to -period/2, so the range is [-period/2,
+    period/2), the range of Gymnasium's ``angle_normalize`` (Pendulum). Termination rules, rewards and
+    features see the wrapped value.
+    """
+
+    dimension: int = Field(ge=0, le=1023)
+    period: PositiveFloat
+    low: FiniteFloat | None = None
+
+    @property
+    def range_low(self) -> float:
+        return -0.5 * self.period if self.low is None else self.low
+
+
+class StateBound(_Strict):
+    """Limits of one state dimension, clipped after each step of a model rollout as the environment clips.
+
+    ``low`` and ``high`` may each be absent (no limit on that side). ``stop_at_low`` lists the dimensions set to
+    0 on a step that takes this dimension below ``low`` (the step is clipped at the bound), ``stop_at_high``
+    the same at ``high``: mountain car's inelastic left wall is ``{"dimension": 0, "low": -1.2, "high": 0.6,
+    "stop_at_low": [1]}``. They are declared, never executed.
+    """
+
+    dimension: int = Field(ge=0, le=1023)
+    low: FiniteFloat | None = None
+    high: FiniteFloat | None = None
+    stop_at_low: tuple[Annotated[int, Field(ge=0, le=1023)], ...] = Field(default=(), max_length=1024)
+    stop_at_high: tuple[Annotated[int, Field(ge=0, le=1023)], ...] = Field(default=(), max_length=1024)
+
+    @model_validator(mode="after")
+    def _check(self) -> StateBound:
+        name = f"bound of dimension {self.dimension}"
+        if self.low is None and self.high is None:
+            raise ValueError(f"{name}: give low, high or both")
+        if self.low is not None and self.high is not None and not self.low < self.high:
+            raise ValueError(f"{name}: low ({self.low}) must be below high ({self.high})")
+        for side, stops, limit in (
+            ("low", self.stop_at_low, self.low),
+            ("high", self.stop_at_high, self.high),
+        ):
+            if stops and limit is None:
+                raise ValueError(f"{name}: stop_at_{side} needs a {side} bound")
+            if self.dimension in stops:
+                raise ValueError(f"{name}: stop_at_{side} lists the bounded dimension itself")
+            if len(set(stops)) != len(stops):
+                raise ValueError(f"{name}: stop_at_{side} lists a dimension twice")
+        return self
+
+
 class ModelSpec(_Strict):
     """The learned models of MBOA (eq. 18) and how a model rollout (eq. 11) runs.
 
     The transition model predicts the change of state: s'_i = s_i + w_i . f(s, a); the reward model is
     r = w_r . g(s, a, s'), fitted on the steps that did not end the episode (their reward is the rule's).
+    ``periodic`` declares the angles among the state dimensions and ``bounds`` the limits the environment
+    clips the state to; a rollout applies both after each model step (wrap, then clip, then stops), so it
+    never leaves the declared box.
     """
 
     transition_features: tuple[str, ...] = Field(min_length=1, max_length=256)
@@ -152,6 +220,59 @@ class ModelSpec(_Strict):
     horizon_reward: FiniteFloat = 0.0
     rollouts: int = Field(default=10, ge=1, le=10_000)
     ridge: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 1e-6
+    periodic: tuple[PeriodicDimension, ...] = Field(default=(), max_length=1024)
+    bounds: tuple[StateBound, ...] = Field(default=(), max_length=1024)
+
+    @model_validator(mode="after")
+    def _state_space(self) -> ModelSpec:
+        periodic = [p.dimension for p in self.periodic]
+        bounded = [b.dimension for b in self.bounds]
+        for field, dimensions in (("periodic", periodic), ("bounds", bounded)):
+            repeated = sorted({d for d in dimensions if dimensions.count(d) > 1})
+            if repeated:
+                raise ValueError(f"model.{field}: dimension {repeated[0]} is declared twice")
+        both = sorted(set(periodic) & set(bounded))
+        if both:
+            raise ValueError(
+                f"model.bounds: dimension {both[0]} is periodic; an angle has no bounds (its range is its period)"
+            )
+        ranges = {p.dimension: (p.range_low, p.range_low + p.period) for p in self.periodic}
+        ranges.update({b.dimension: (b.low, b.high) for b in self.bounds})
+        for k, bound in enumerate(self.bounds):
+            for stopped in bound.stop_at_low + bound.stop_at_high:
+                low, high = ranges.get(stopped, (None, None))
+                if stopped in periodic:  # the range [low, low + period)
+                    inside = low <= 0.0 < high
+                else:
+                    inside = (low is None or low <= 0.0) and (high is None or high >= 0.0)
+                if not inside:
+                    raise ValueError(
+                        f"model.bounds[{k}]: a stop sets dimension {stopped} to 0, which is outside its "
+                        f"declared range [{low}, {high}]"
+                    )
+        return self
+
+    def check_state_size(self, state_size: int) -> None:
+        """Raise ValueError naming the first periodic or bounded dimension (or stop) beyond the state."""
+        for k, periodic in enumerate(self.periodic):
+            if periodic.dimension >= state_size:
+                raise ValueError(
+                    f"model.periodic[{k}].dimension: {periodic.dimension} is out of range for a state of "
+                    f"size {state_size}"
+                )
+        for k, bound in enumerate(self.bounds):
+            if bound.dimension >= state_size:
+                raise ValueError(
+                    f"model.bounds[{k}].dimension: {bound.dimension} is out of range for a state of size "
+                    f"{state_size}"
+                )
+            for side in ("stop_at_low", "stop_at_high"):
+                for stopped in getattr(bound, side):
+                    if stopped >= state_size:
+                        raise ValueError(
+                            f"model.bounds[{k}].{side}: {stopped} is out of range for a state of size "
+                            f"{state_size}"
+                        )
 
 
 class GPSpec(_Strict):
@@ -237,6 +358,12 @@ class StudySpec(_Strict):
                     validate_features(texts, state_size, action_size, sources)
                 except FeatureError as error:
                     raise ValueError(f"model.{field}{error}") from None
+            for k, rule in enumerate(self.model.termination):
+                try:
+                    validate_features(rule.reward_features, state_size, action_size, TERMINATION_SOURCES)
+                except FeatureError as error:
+                    raise ValueError(f"model.termination[{k}].reward_features{error}") from None
+            self.model.check_state_size(state_size)
         return self
 
     @property
@@ -350,6 +477,14 @@ def compile_model_features(spec: StudySpec) -> tuple[FeatureSet, FeatureSet, Fea
         FeatureSet(spec.model.reward_features, S, A, REWARD_SOURCES),
         FeatureSet([f for r in spec.model.termination for f in r.features], S, A, TERMINATION_SOURCES),
     )
+
+
+def compile_termination_reward_features(spec: StudySpec) -> FeatureSet:
+    """Every termination rule's reward features, rule after rule, on the reached state (``s``)."""
+    assert spec.model is not None
+    S, A = spec.policy.observation_size, spec.policy.action_size
+    texts = [f for r in spec.model.termination for f in r.reward_features]
+    return FeatureSet(texts, S, A, TERMINATION_SOURCES)
 
 
 # ---------------------------------------------------------------------------------------------------------

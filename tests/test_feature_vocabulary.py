@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from pydantic import ValidationError
 
 from mboa.client.features import (
     KIND_PRODUCT,
@@ -17,7 +18,17 @@ from mboa.client.features import (
     validate_features,
 )
 from mboa.client.policies import Policy
-from mboa.client.schema import PolicySpec
+from mboa.client.schema import (
+    REWARD_SOURCES,
+    TRANSITION_SOURCES,
+    PolicySpec,
+    StudySpec,
+    TerminationRule,
+    compile_model_features,
+    compile_termination_reward_features,
+)
+from mboa.service.optimizer.models import LinearModel
+from mboa.service.optimizer.rollouts import CommonRandomNumbers, Termination, model_mean
 
 S, A = 3, 2
 ALL_SOURCES = ("s", "a", "s'", "ds")
@@ -196,3 +207,111 @@ def test_indices_and_sources_of_new_forms_are_checked() -> None:
         FeatureSet(["cos(2*a[0])"], S, A, ("s",))
     with pytest.raises(FeatureError, match="out of range"):
         FeatureSet(["s[5]^2"], S, A, ("s",))
+
+
+# -- a termination reward that is a feature sum of the reached state ------------------------------------------
+
+
+def _counting_model(state_size: int = 1) -> LinearModel:
+    """s' = s + 1 in every dimension, reward 0 on every step the rules do not end."""
+    return LinearModel(
+        transition_features=FeatureSet(["1"], state_size, 1, TRANSITION_SOURCES),
+        reward_features=FeatureSet(["1"], state_size, 1, REWARD_SOURCES),
+        transition_weights=np.ones((state_size, 1)),
+        reward_weights=np.zeros(1),
+        transition_residual_std=np.zeros(state_size),
+        reward_residual_std=0.0,
+        n_transitions=0,
+    )
+
+
+def _termination(rules: list[TerminationRule], state_size: int = 1) -> Termination:
+    spec = _spec_with(rules, state_size)
+    _, _, termination_features = compile_model_features(spec)
+    return Termination.from_rules(termination_features, rules, compile_termination_reward_features(spec))
+
+
+def _spec_with(rules, state_size: int = 1) -> StudySpec:
+    return StudySpec.model_validate(
+        {
+            "name": "termination-reward",
+            "policy": {
+                "family": "linear_gaussian",
+                "observation_size": state_size,
+                "features": ["1"],
+                "action_low": [-1.0],
+                "action_high": [1.0],
+            },
+            "model": {
+                "transition_features": ["1"],
+                "reward_features": ["1"],
+                "horizon": 50,
+                "termination": [r if isinstance(r, dict) else r.model_dump() for r in rules],
+            },
+        }
+    )
+
+
+def _rollout(termination: Termination, initial: list[list[float]], horizon: int = 50) -> np.ndarray:
+    policy = Policy(_spec_with([], len(initial[0])).policy)
+    returns = []
+    for start in initial:  # one rollout each, to read each one's return
+        one = CommonRandomNumbers(np.asarray([start], dtype=float), np.zeros((horizon, 1, 1)))
+        returns.append(model_mean(np.zeros((1, 1)), _counting_model(len(start)), policy, termination, one)[0])
+    return np.array(returns)
+
+
+def test_the_ending_step_is_rewarded_with_the_rules_feature_sum_at_the_reached_state() -> None:
+    # From s = 0.25 the state counts up 1.25, 2.25, 3.25: the rule s > 3 ends the third step, whose reward is
+    # 1 + 2 s'^2 - cos(3 s') at s' = 3.25, and the two steps before it earn 0.
+    rule = TerminationRule(
+        feature="s[0]",
+        above=3.0,
+        reward=1.0,
+        reward_features=["s[0]^2", "cos(3*s[0])"],
+        reward_weights=[2.0, -1.0],
+    )
+    got = _rollout(_termination([rule]), [[0.25], [2.5]])
+    expected = [1 + 2 * 3.25**2 - np.cos(3 * 3.25), 1 + 2 * 3.5**2 - np.cos(3 * 3.5)]
+    np.testing.assert_allclose(got, expected, rtol=1e-14)
+
+
+def test_each_rule_gives_its_own_feature_sum_and_a_constant_rule_its_constant() -> None:
+    rules = [
+        TerminationRule(feature="s[0]", above=3.0, reward=-5.0),
+        TerminationRule(
+            feature="s[1]", above=2.0, reward_features=["s[0]*s[1]", "s[1]"], reward_weights=[1.0, 10.0]
+        ),
+    ]
+    termination = _termination(rules, state_size=2)
+    # From (0.5, 0): (1.5, 1), (2.5, 2), (3.5, 3): both fire at the third step; the first rule is the reward.
+    # From (0, 0.5): (1, 1.5), (2, 2.5): the second rule fires at the second step, s' = (2, 2.5).
+    got = _rollout(termination, [[0.5, 0.0], [0.0, 0.5]])
+    np.testing.assert_allclose(got, [-5.0, 2 * 2.5 + 10 * 2.5], rtol=1e-14)
+    ended, reward = termination.check(np.array([[2.0, 2.5], [3.5, 0.0], [0.0, 0.0]]))
+    assert list(ended) == [True, True, False]
+    np.testing.assert_allclose(reward[:2], [2 * 2.5 + 10 * 2.5, -5.0], rtol=1e-14)
+
+
+def test_a_termination_reward_of_features_is_validated_with_the_field_and_position() -> None:
+    with pytest.raises(ValidationError, match="one weight per feature"):
+        TerminationRule(feature="s[0]", above=1.0, reward_features=["s[0]"], reward_weights=[])
+    bad = {"feature": "s[0]", "above": 1.0, "reward_features": ["1", "s[0]^3"], "reward_weights": [1.0, 1.0]}
+    with pytest.raises(ValidationError) as info:
+        _spec_with([bad])
+    assert "model.termination[0].reward_features[1]" in str(info.value) and "at position 4 " in str(
+        info.value
+    )
+    action = {"feature": "s[0]", "above": 1.0, "reward_features": ["a[0]"], "reward_weights": [1.0]}
+    with pytest.raises(ValidationError, match="may be used here"):
+        _spec_with([action])
+    with pytest.raises(ValidationError, match="finite"):
+        TerminationRule(feature="s[0]", above=1.0, reward_features=["s[0]"], reward_weights=[float("nan")])
+
+
+def test_the_constant_termination_reward_is_unchanged() -> None:
+    rule = TerminationRule(feature="s[0]", above=3.0, reward=7.0)
+    assert rule.reward_features == () and rule.reward_weights == ()
+    termination = _termination([rule])
+    assert termination.reward_features is None
+    np.testing.assert_array_equal(_rollout(termination, [[0.25]]), [7.0])

@@ -45,11 +45,16 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from mboa.client.policies import Policy
-from mboa.client.schema import StudySpec, Trajectory, compile_model_features
+from mboa.client.schema import (
+    StudySpec,
+    Trajectory,
+    compile_model_features,
+    compile_termination_reward_features,
+)
 from mboa.service.optimizer.acquisition import expected_improvement, log_expected_improvement
 from mboa.service.optimizer.direct import direct_minimize
 from mboa.service.optimizer.gp import GPFit, GPPosterior, Hyperparameters, fit_gp, fixed_gp_fit
-from mboa.service.optimizer.models import EpisodeData, learn_model
+from mboa.service.optimizer.models import EpisodeData, StateSpace, learn_model
 from mboa.service.optimizer.rollouts import Termination, draw_common_random_numbers, model_mean
 
 # A model-based mean more than this many times the scale of the observed returns carries no information
@@ -270,7 +275,11 @@ class Optimizer:
         if self.model_based:
             transition, reward, termination = compile_model_features(spec)
             self._transition_features, self._reward_features = transition, reward
-            self._termination = Termination.from_rules(termination, spec.model.termination)
+            self._termination = Termination.from_rules(
+                termination, spec.model.termination, compile_termination_reward_features(spec)
+            )
+            # The declared angles and limits (model.periodic, model.bounds), or None: fit and rollouts as ever.
+            self._state_space = StateSpace.from_model_spec(spec.model, spec.policy.observation_size)
         self._observations: list[Observation] = []
         self._running: dict[int, np.ndarray] = {}
         self._requeued: list[tuple[int, np.ndarray]] = []
@@ -639,6 +648,7 @@ class Optimizer:
             horizon=model_spec.horizon,
             horizon_reward=model_spec.horizon_reward,
             ridge=model_spec.ridge,
+            state_space=self._state_space,
         )
         initial_states = np.array([o.episode.states[0] for o in self._observations if o.episode is not None])
         draws = draw_common_random_numbers(

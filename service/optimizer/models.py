@@ -12,6 +12,12 @@ The paper's LearnModel is "standard linear regression"; we add an optional ridge
 episodes, when there are fewer transitions than features. The reward model is fitted only on steps that
 did not end the episode by a termination rule (their reward is the rule's, not the model's), and the
 horizon reward is taken off the last step of an episode that reached the horizon.
+
+A study may declare angles and limits among the state dimensions (``StateSpace``, from ``model.periodic`` and
+``model.bounds``). The change of an angle is fitted wrapped into [-period/2, period/2): a step from just
+below +pi to just above -pi is the small step it is, not a jump of -2 pi that the linear model of eq. 18
+cannot express. The rollouts (rollouts.py) put every model step back into the declared state space
+(``StateSpace.project``).
 """
 
 from __future__ import annotations
@@ -33,6 +39,98 @@ class EpisodeData:
     terminated: bool
 
 
+def wrap(values: np.ndarray, low: np.ndarray, period: np.ndarray) -> np.ndarray:
+    """values wrapped into [low, low + period), element-wise (low and period broadcast against values).
+
+    ``low + mod(values - low, period)``; the two rounding cases where that lands on ``low + period`` (a value an
+    ulp below ``low``, or one whose sum rounds up) are the angle ``low``.
+    """
+    offset = np.mod(values - low, period)
+    wrapped = low + np.where(offset >= period, 0.0, offset)
+    return np.where(wrapped >= low + period, low, wrapped)
+
+
+@dataclass(frozen=True)
+class StateSpace:
+    """The declared state space of a study's model: angles (wrapped) and limits (clipped, with stops).
+
+    ``project`` is applied to every state a model rollout reaches (eq. 11 through eq. 18), in this order:
+    each periodic dimension is wrapped into [low, low + period); each bounded dimension is clipped into
+    [low, high]; then every dimension a stop lists is set to 0 where its bounded dimension was clipped at
+    that side (mountain car's left wall: the position clipped at -1.2 sets the velocity to 0).
+    """
+
+    periodic_dimensions: np.ndarray  # (P,) int
+    periodic_low: np.ndarray  # (P,) start of each range
+    periods: np.ndarray  # (P,)
+    bounded_dimensions: np.ndarray  # (B,) int
+    low: np.ndarray  # (B,), -inf where there is no lower bound
+    high: np.ndarray  # (B,), +inf where there is no upper bound
+    stop_at_low: np.ndarray  # (B, S) 1.0 where clipping bound b at its low sets dimension i to 0
+    stop_at_high: np.ndarray  # (B, S)
+
+    @classmethod
+    def from_model_spec(cls, model_spec, state_size: int) -> StateSpace | None:
+        """The state space of ``model_spec`` (a ``ModelSpec``), or None when it declares neither angles nor
+        bounds (then the rollouts and the fit are exactly those of eq. 11 and eq. 18 without it)."""
+        if not model_spec.periodic and not model_spec.bounds:
+            return None
+        model_spec.check_state_size(state_size)
+        stops = np.zeros((2, len(model_spec.bounds), state_size))
+        for b, bound in enumerate(model_spec.bounds):
+            stops[0, b, list(bound.stop_at_low)] = 1.0
+            stops[1, b, list(bound.stop_at_high)] = 1.0
+        return cls(
+            periodic_dimensions=np.array([p.dimension for p in model_spec.periodic], dtype=int),
+            periodic_low=np.array([p.range_low for p in model_spec.periodic], dtype=float),
+            periods=np.array([p.period for p in model_spec.periodic], dtype=float),
+            bounded_dimensions=np.array([b.dimension for b in model_spec.bounds], dtype=int),
+            low=np.array([-np.inf if b.low is None else b.low for b in model_spec.bounds], dtype=float),
+            high=np.array([np.inf if b.high is None else b.high for b in model_spec.bounds], dtype=float),
+            stop_at_low=stops[0],
+            stop_at_high=stops[1],
+        )
+
+    def wrap_change(self, change: np.ndarray) -> np.ndarray:
+        """The change of state (..., S) with each periodic dimension wrapped into [-period/2, period/2)."""
+        if not len(self.periodic_dimensions):
+            return change
+        change = change.copy()
+        change[..., self.periodic_dimensions] = wrap(
+            change[..., self.periodic_dimensions], -0.5 * self.periods, self.periods
+        )
+        return change
+
+    def project(self, states: np.ndarray) -> np.ndarray:
+        """States (..., S) put into the declared state space: wrapped, clipped, stopped (a new array)."""
+        states = states.copy()
+        if len(self.periodic_dimensions):
+            states[..., self.periodic_dimensions] = wrap(
+                states[..., self.periodic_dimensions], self.periodic_low, self.periods
+            )
+        if len(self.bounded_dimensions):
+            values = states[..., self.bounded_dimensions]
+            below, above = values < self.low, values > self.high
+            states[..., self.bounded_dimensions] = np.minimum(np.maximum(values, self.low), self.high)
+            if self.stop_at_low.any() or self.stop_at_high.any():
+                stopped = (below @ self.stop_at_low + above @ self.stop_at_high) > 0
+                states = np.where(stopped, 0.0, states)
+        return states
+
+    def contains(self, states: np.ndarray) -> np.ndarray:
+        """Whether each state (..., S) is inside the declared ranges and bounds, shape (...,)."""
+        inside = np.ones(states.shape[:-1], dtype=bool)
+        if len(self.periodic_dimensions):
+            angles = states[..., self.periodic_dimensions]
+            inside &= np.all(
+                (angles >= self.periodic_low) & (angles < self.periodic_low + self.periods), axis=-1
+            )
+        if len(self.bounded_dimensions):
+            values = states[..., self.bounded_dimensions]
+            inside &= np.all((values >= self.low) & (values <= self.high), axis=-1)
+        return inside
+
+
 @dataclass(frozen=True)
 class LinearModel:
     """Fitted weights of eq. 18 and the features they apply to."""
@@ -44,6 +142,7 @@ class LinearModel:
     transition_residual_std: np.ndarray  # (S,) root mean squared one-step error on the training data
     reward_residual_std: float
     n_transitions: int
+    state_space: StateSpace | None = None  # angles and limits, applied by the rollouts after each step
 
     def __post_init__(self) -> None:
         # The weighted sums of eq. 18 compiled once (see LinearCombination): the rollouts' hot path.
@@ -53,7 +152,7 @@ class LinearModel:
         object.__setattr__(self, "_reward", LinearCombination(self.reward_features, self.reward_weights))
 
     def next_state(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        """s' = s + w . f(s, a) for a batch (eq. 18)."""
+        """s' = s + w . f(s, a) for a batch (eq. 18), before the state space's wrap and clip (``project``)."""
         return states + self._change(s=states, a=actions)
 
     def reward(self, states: np.ndarray, actions: np.ndarray, next_states: np.ndarray) -> np.ndarray:
@@ -107,17 +206,21 @@ def learn_model(
     horizon: int,
     horizon_reward: float = 0.0,
     ridge: float = 1e-6,
+    state_space: StateSpace | None = None,
 ) -> LinearModel:
     """LearnModel(D) of Algorithm 2, step 2: fit eq. 18 to every stored transition.
 
-    Raises ValueError when the episodes hold no transition at all.
+    With a ``state_space``, the target s' - s of each periodic dimension is wrapped into [-period/2,
+    period/2) before the least squares. Raises ValueError when the episodes hold no transition at all.
     """
     episodes = [e for e in episodes if len(e.rewards) > 0]
     if not episodes:
         raise ValueError("no transitions to learn a model from")
     s, a, s_next, r, reward_mask = stack_transitions(episodes, horizon, horizon_reward)
     f = transition_features(s=s, a=a)
-    change = s_next - s
+    change = s_next - s  # the target of eq. 18
+    if state_space is not None:
+        change = state_space.wrap_change(change)
     W = ridge_least_squares(f, change, ridge).T
     transition_residual = np.sqrt(np.mean((f @ W.T - change) ** 2, axis=0))
     if reward_mask.any():
@@ -135,4 +238,5 @@ def learn_model(
         transition_residual_std=transition_residual,
         reward_residual_std=reward_residual,
         n_transitions=len(r),
+        state_space=state_space,
     )

@@ -11,6 +11,12 @@ simulated episodes). Common random numbers: every theta sees the same N initial 
 noise, so within one ask m is a deterministic, smooth-as-possible function of theta and the differences
 between thetas are not drowned in Monte-Carlo noise. Early exit: finished episodes are dropped from the
 working arrays, and the loop stops when none is left.
+
+When the study declares a state space (``model.periodic``, ``model.bounds``; ``StateSpace`` in models.py),
+every state of a rollout is put into it (``StateSpace.project``: angles wrapped into [low, low + period),
+the default range being [-period/2, period/2), limits clipped, stops applied), the initial states too; the
+reward model, the termination rules and the policy see the projected state, so a rollout never leaves the
+declared box. Without one, the rollouts are exactly those above (bit for bit).
 """
 
 from __future__ import annotations
@@ -53,22 +59,35 @@ def draw_common_random_numbers(
 class Termination:
     """Termination rules: the episode ends when a rule's value > above or < below; that step's reward.
 
-    A rule's value is a weighted sum of features: ``features(s') @ weights`` with one column per rule.
+    A rule's value is a weighted sum of features: ``features(s') @ weights`` with one column per rule. The
+    reward of the step a rule ends is ``rewards[rule]``, plus ``reward_features(s') @ reward_weights[:, rule]``
+    when the rules have reward features (``TerminationRule.reward_features``).
     """
 
     features: FeatureSet
     weights: np.ndarray  # (n_features, R)
     above: np.ndarray  # (R,), +inf where the rule has no upper threshold
     below: np.ndarray  # (R,), -inf where the rule has no lower threshold
-    rewards: np.ndarray  # (R,)
+    rewards: np.ndarray  # (R,) the constant part of each rule's reward
+    reward_features: FeatureSet | None = None
+    reward_weights: np.ndarray | None = None  # (n_reward_features, R)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "_values", LinearCombination(self.features, self.weights))
         object.__setattr__(self, "_any_below", bool(np.isfinite(self.below).any()))
+        with_features = self.reward_features is not None and len(self.reward_features) > 0
+        object.__setattr__(
+            self,
+            "_reward_sums",
+            LinearCombination(self.reward_features, self.reward_weights) if with_features else None,
+        )
 
     @classmethod
-    def from_rules(cls, features: FeatureSet, rules) -> Termination:
-        """``features`` holds every rule's features, rule after rule, as ``compile_model_features`` builds it."""
+    def from_rules(
+        cls, features: FeatureSet, rules, reward_features: FeatureSet | None = None
+    ) -> Termination:
+        """``features`` holds every rule's features, rule after rule, as ``compile_model_features`` builds it;
+        ``reward_features`` every rule's reward features, as ``compile_termination_reward_features`` does."""
         rules = list(rules)
         weights = np.zeros((len(features), len(rules)))
         row = 0
@@ -80,12 +99,37 @@ class Termination:
             raise ValueError(f"the rules have {row} features, the feature set {len(features)}")
         above = np.array([np.inf if r.above is None else r.above for r in rules], dtype=float)
         below = np.array([-np.inf if r.below is None else r.below for r in rules], dtype=float)
-        return cls(features, weights, above, below, np.array([r.reward for r in rules], dtype=float))
+        rewards = np.array([r.reward for r in rules], dtype=float)
+        n_reward_features = sum(len(r.reward_features) for r in rules)
+        if n_reward_features == 0:
+            return cls(features, weights, above, below, rewards)
+        if reward_features is None or len(reward_features) != n_reward_features:
+            raise ValueError(
+                f"the rules have {n_reward_features} reward features, the feature set "
+                f"{0 if reward_features is None else len(reward_features)}"
+            )
+        reward_weights = np.zeros((n_reward_features, len(rules)))
+        row = 0
+        for column, rule in enumerate(rules):
+            for weight in rule.reward_weights:
+                reward_weights[row, column] = weight
+                row += 1
+        return cls(features, weights, above, below, rewards, reward_features, reward_weights)
 
     def check(self, next_states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(ended, reward of the first rule that fired) for a batch of reached states."""
         ended, fired = self._fired(next_states)
-        return ended, self.rewards[np.argmax(fired, axis=-1)] if len(self.rewards) else np.zeros(len(ended))
+        if not len(self.rewards):
+            return ended, np.zeros(len(ended))
+        return ended, self.end_rewards(next_states, fired)
+
+    def end_rewards(self, next_states: np.ndarray, fired: np.ndarray) -> np.ndarray:
+        """The reward of the first rule that fired in each row (rows where none fired get rule 0's)."""
+        first = np.argmax(fired, axis=-1)
+        if self._reward_sums is None:
+            return self.rewards[first]
+        sums = self._reward_sums(s=next_states)  # (n, R): every rule's feature sum at the reached state
+        return self.rewards[first] + np.take_along_axis(sums, first[:, None], axis=-1)[:, 0]
 
     def _fired(self, next_states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if len(self.rewards) == 0:
@@ -129,6 +173,9 @@ def _model_mean(thetas, model, policy, termination, draws, horizon_reward) -> np
     states = draws.initial_states[rollout]
     running_return = np.zeros(M * N)
     last_step = draws.horizon - 1
+    state_space = model.state_space
+    if state_space is not None:
+        states = state_space.project(states)
     state_ones = np.ones(states.shape[-1])
     for t in range(draws.horizon):
         noise = draws.policy_noise[t][rollout]
@@ -137,12 +184,14 @@ def _model_mean(thetas, model, policy, termination, draws, horizon_reward) -> np
         else:
             actions = policy.act_linear(linear[0], linear[1], states, noise)
         next_states = model.next_state(states, actions)
+        if state_space is not None:
+            next_states = state_space.project(next_states)
         rewards = model.reward(states, actions, next_states)
         ended, fired = termination._fired(next_states)
         diverged = ~np.isfinite(rewards + next_states @ state_ones)
         any_diverged, any_ended = diverged.any(), ended.any()
         if any_ended or any_diverged:
-            end_reward = termination.rewards[np.argmax(fired, axis=-1)] if any_ended else 0.0
+            end_reward = termination.end_rewards(next_states, fired) if any_ended else 0.0
             if any_diverged:
                 ended = ended | diverged
                 end_reward = np.where(diverged, 0.0, end_reward)
