@@ -60,8 +60,11 @@ def run_episode(
     """Run one episode of ``policy`` with parameters ``theta``; returns (return, trajectory).
 
     The episode ends when the environment says terminated or truncated, or after ``max_steps``.
-    ``trajectory.terminated`` is the environment's ``terminated`` flag of the last step.
+    ``trajectory.terminated`` is the environment's ``terminated`` flag of the last step. The stored actions
+    are those the environment applied: ``env.applied_action(action)`` when the environment has it (the
+    Gymnasium adapter: the action cast to its space's dtype and clipped to its bounds), else the policy's.
     """
+    applied_action = getattr(env, "applied_action", None)
     theta = policy.check_theta(theta)
     observation, _ = env.reset(seed=int(rng.integers(2**31 - 1)))
     states = [np.asarray(observation, dtype=float).ravel()]
@@ -73,7 +76,8 @@ def run_episode(
         action = policy.act(theta, states[-1], noise)
         observation, reward, terminated, truncated, _ = env.step(action)
         states.append(np.asarray(observation, dtype=float).ravel())
-        actions.append(np.asarray(action, dtype=float).ravel())
+        stored = action if applied_action is None else applied_action(action)
+        actions.append(np.asarray(stored, dtype=float).ravel())
         rewards.append(float(reward))
         step += 1
         if terminated or truncated:
