@@ -159,7 +159,12 @@ def main(args: argparse.Namespace) -> int:
     with client:
         try:
             if args.gym:
+                from mboa.client.gym import make_gym_env
+
                 spec = _spec_from_file(args.spec, args.study)
+                # The environment is checked against the spec (spaces, action bounds) before the study is
+                # created: a mismatch (SpecMismatch, a ValueError) leaves nothing on the server.
+                env = make_gym_env(args.gym, spec)
                 study = Patience(address, f"create or load study {args.study}").call(
                     lambda: client.create_study(spec)
                 )
@@ -179,11 +184,7 @@ def main(args: argparse.Namespace) -> int:
         except (ServiceError, ValueError, OSError) as error:
             print(f"mboa worker: {error}", file=sys.stderr)
             return 2
-        if args.gym:
-            from mboa.client.gym import make_gym_env
-
-            env = make_gym_env(args.gym, study.spec)
-        else:
+        if not args.gym:
             env = get_task(args.task).make_env()
 
         def report(trial, ret, trajectory):
