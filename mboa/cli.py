@@ -32,6 +32,13 @@ def _serve_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="do not compute the next suggestion in the background after a tell",
     )
+    parser.add_argument(
+        "--compute-processes",
+        type=_non_negative_int,
+        metavar="N",
+        help="worker processes that compute asks (default: one per core, plus one for the background "
+        "suggestion); 0 computes them in the server's own threads, where they hold the GIL",
+    )
     zenoh = parser.add_argument_group("Zenoh (the workers' transport; HTTP is served as well)")
     zenoh.add_argument(
         "--zenoh-listen",
@@ -89,14 +96,18 @@ def _serve_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _positive_int(text: str) -> int:
+def _positive_int(text: str, least: int = 1) -> int:
     try:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    if value < least:
+        raise argparse.ArgumentTypeError(f"must be at least {least}, got {value}")
     return value
+
+
+def _non_negative_int(text: str) -> int:
+    return _positive_int(text, least=0)
 
 
 def _is_loopback(host: str) -> bool:
@@ -234,7 +245,17 @@ def serve(args: argparse.Namespace) -> int:
         # The store's message names the store (with any password hidden); the URL itself is not echoed.
         print(f"mboa serve: cannot open the store: {error}", file=sys.stderr)
         return 2
-    studies = Studies(store, prefetch=not args.no_prefetch, limits=limits)
+    ask_threads = os.cpu_count() or 2
+    processes = args.compute_processes
+    if processes is None:  # a process free for every thread that computes: the ask threads and the prefetch
+        processes = ask_threads + (0 if args.no_prefetch else 1)
+    studies = Studies(
+        store,
+        prefetch=not args.no_prefetch,
+        ask_threads=ask_threads,
+        limits=limits,
+        compute_processes=processes,
+    )
     bridge = None
     if not args.no_zenoh:
         import zenoh

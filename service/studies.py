@@ -63,6 +63,7 @@ from mboa.client.schema import (
     check_trajectory_fits,
 )
 from mboa.service.auth import Forbidden, Unauthorized
+from mboa.service.compute import AheadControl, Compute
 from mboa.service.optimizer import Optimizer
 from mboa.service.optimizer.mboa import SAME_THETA_TOLERANCE, Suggestion
 from mboa.service.optimizer.models import EpisodeData
@@ -219,9 +220,11 @@ class StudyState:
     lock: threading.RLock = field(default_factory=threading.RLock)
     # Bumped by every change the optimizer sees; a suggestion computed ahead is valid for one version.
     version: int = 0
-    # (version, trial id, future, snapshot, promoted): the suggestion computed ahead; ``promoted`` is set
-    # once an ask waits for it, which lets it run while other studies' asks compute.
-    prefetch: tuple[int, int, Future, Optimizer, threading.Event] | None = None
+    # (version, trial id, future, snapshot, control): the suggestion computed ahead; ``control`` promotes it
+    # once an ask waits for it, which lets it run while other studies' asks compute, or cancels it.
+    prefetch: tuple[int, int, Future, Optimizer, AheadControl] | None = None
+    # The name the compute processes keep this study's optimizer replica under (one per optimizer object).
+    compute_key: str = field(default_factory=lambda: secrets.token_hex(8))
     # True while a batch of asks is computed: a suggestion computed ahead then would be for a state the
     # batch's commits are about to replace, so a tell meanwhile only asks for one (prefetch_wanted), which
     # is started when the batch is committed. Both guarded by ``lock``.
@@ -326,6 +329,9 @@ class Studies:
         Compute the next suggestion in the background after every tell.
     ask_threads
         Threads computing asks; one study's asks are served by one of them at a time, in batches.
+    compute_processes
+        Worker processes the asks are computed in (:class:`~mboa.service.compute.Compute`); 0 computes them
+        in the ask and prefetch threads themselves. ``mboa serve`` uses one more than there are such threads.
     limits
         What studies may use (:class:`Limits`).
     """
@@ -337,14 +343,14 @@ class Studies:
         prefetch: bool = True,
         ask_threads: int | None = None,
         limits: Limits | None = None,
+        compute_processes: int = 0,
     ):
         self.store = store
         self.clock = clock
         self.limits = limits or Limits()
-        # Asks computing now, in every study: a suggestion computed ahead (which no ask waits for yet) pauses
-        # at its next checkpoint while there is one, so one study's prefetch never delays another's ask.
-        self._asks_computing = 0
-        self._asks_done = threading.Condition()
+        # Where asks are computed. While an ask computes anywhere, a suggestion computed ahead (which no ask
+        # waits for yet) pauses at its next checkpoint, so one study's prefetch never delays another's ask.
+        self._compute = Compute(compute_processes)
         # After a tell, the next suggestion is computed in the background, so that the next ask (a robot
         # resetting, a worker starting its next episode) finds it ready. One thread: asks are CPU-bound.
         self._prefetcher = (
@@ -640,9 +646,9 @@ class Studies:
     ) -> list[PendingAsk]:
         """Compute the batch's members one after another on ``snapshot`` and commit each; returns the asks
         that have to be computed again, on the study as it is now."""
-        suggestions = self._suggestions(snapshot, ids, ahead)
+        suggestions = self._suggestions(state, snapshot, ids, ahead)
         for position, pending in enumerate(batch):
-            with self._computing_ask():
+            with self._compute.computing_ask():
                 suggestion, prefetched = next(suggestions)  # no lock held
             state.last_ask_seconds = suggestion.info.seconds or state.last_ask_seconds
             with state.lock:
@@ -656,9 +662,8 @@ class Studies:
                 return batch[position + 1 :]  # the store failed: the rest as if this ask had not been
         return []
 
-    @staticmethod
     def _suggestions(
-        snapshot: Optimizer, ids: list[int], ahead: tuple[Future, Optimizer] | None
+        self, state: StudyState, snapshot: Optimizer, ids: list[int], ahead: tuple[Future, Optimizer] | None
     ) -> Iterator[tuple[Suggestion, bool]]:
         """The batch's suggestions, each computed when asked for, and whether it was computed ahead."""
         if ahead is not None:
@@ -668,27 +673,14 @@ class Studies:
                 log.exception("a prefetched ask failed")
             else:
                 yield first, True
+                snapshot.adopt(first)  # the rest of the batch with it running (computed elsewhere, maybe)
                 ids = ids[1:]
-        for suggestion in snapshot.iter_batch(ids):
-            yield suggestion, False
-
-    @contextmanager
-    def _computing_ask(self) -> Iterator[None]:
-        """Count an ask's computation as running (see ``_yield_to_asks``)."""
-        with self._asks_done:
-            self._asks_computing += 1
+        members = self._compute.iter_batch(state.compute_key, snapshot, ids)
         try:
-            yield
+            for suggestion in members:
+                yield suggestion, False
         finally:
-            with self._asks_done:
-                self._asks_computing -= 1
-                self._asks_done.notify_all()
-
-    def _yield_to_asks(self, promoted: threading.Event) -> None:
-        """A prefetch's checkpoint: wait while any ask computes, unless an ask now waits for this prefetch."""
-        with self._asks_done:
-            while self._asks_computing and not promoted.is_set() and not self._stop.is_set():
-                self._asks_done.wait(0.05)
+            members.close()  # a batch cut short stops its computation at once
 
     @staticmethod
     def _answer(answers: list[tuple[PendingAsk, TrialRecord | BaseException]], state: StudyState) -> None:
@@ -1023,18 +1015,27 @@ class Studies:
             return
         if state.computing:
             if state.prefetch is not None:
-                state.prefetch[2].cancel()
-                state.prefetch = None
+                self._cancel_prefetch(state)
             state.prefetch_wanted = True
             return
         if state.prefetch is not None:
-            state.prefetch[2].cancel()  # computed for a state that is gone (if it has not started yet)
+            self._cancel_prefetch(state)  # computed for a state that is gone
         trial_id = max(state.trials, default=-1) + 1
         snapshot = state.optimizer.snapshot()
-        promoted = threading.Event()
-        snapshot.checkpoint = lambda: self._yield_to_asks(promoted)
-        future = self._prefetcher.submit(snapshot.ask, trial_id)
-        state.prefetch = (state.version, trial_id, future, snapshot, promoted)
+        control = AheadControl()
+        future = self._prefetcher.submit(
+            self._compute.ask_ahead, state.compute_key, snapshot, trial_id, control
+        )
+        state.prefetch = (state.version, trial_id, future, snapshot, control)
+
+    @staticmethod
+    def _cancel_prefetch(state: StudyState) -> None:
+        """Stop the suggestion being computed ahead: not started, it never starts; running, it stops at its
+        next checkpoint."""
+        _, _, future, _, control = state.prefetch
+        future.cancel()
+        control.cancel()
+        state.prefetch = None
 
     @staticmethod
     def _take_prefetch(state: StudyState, trial_id: int) -> tuple[Future, Optimizer] | None:
@@ -1044,12 +1045,12 @@ class Studies:
         prefetch, state.prefetch = state.prefetch, None
         if prefetch is None:
             return None
-        version, prefetched_id, future, snapshot, promoted = prefetch
+        version, prefetched_id, future, snapshot, control = prefetch
         if version != state.version or prefetched_id != trial_id or future.cancel():
             future.cancel()
+            control.cancel()  # stale: it stops at its next checkpoint
             return None
-        promoted.set()  # an ask waits for it now: it no longer pauses for other asks
-        snapshot.checkpoint = lambda: None
+        control.promote()  # an ask waits for it now: it no longer pauses for other asks
         return future, snapshot
 
     def _expire(self, state: StudyState, now: float) -> list[TrialRecord]:
@@ -1116,7 +1117,12 @@ class Studies:
         for state in list(self._studies.values()):
             self._fail_queue(state, RuntimeError("the service is shutting down"))
         if self._prefetcher is not None:
+            for state in list(self._studies.values()):
+                with state.lock:
+                    if state.prefetch is not None:
+                        self._cancel_prefetch(state)
             self._prefetcher.shutdown(wait=True, cancel_futures=True)
+        self._compute.close()
         self._stop.set()
         if self._watcher is not None:
             self._watcher.join(timeout=5)

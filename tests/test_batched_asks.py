@@ -89,7 +89,7 @@ def computation_held(studies: Studies):
     """Inside, a suggestion computed ahead after a tell starts and then stops at its first checkpoint (where
     it would pause for other studies' asks) until the gate is set: it is not ready."""
     gate = threading.Event()
-    studies._yield_to_asks = lambda promoted: gate.wait()
+    studies._compute._ahead_checkpoint = lambda control: gate.wait()
     try:
         yield gate
     finally:

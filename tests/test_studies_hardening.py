@@ -274,7 +274,7 @@ def test_a_prefetch_pauses_while_another_studys_ask_computes(made):
     gate = threading.Event()
     studies.get("b").optimizer.checkpoint = gate.wait  # b's next ask computes until the gate opens
     b_ask = studies.ask_future("b")
-    while not studies._asks_computing:
+    while not studies._compute._asks_computing.value:
         time.sleep(0.001)
     last = studies.ask("a")  # a's tell below starts a's prefetch while b's ask computes
     studies.tell("a", last.id, *episode(last.theta, seed=9), secret=secret_of(last))
