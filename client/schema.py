@@ -468,6 +468,75 @@ def check_episode_steps(spec: StudySpec, steps: int) -> None:
         raise ValueError(f"trajectory has {steps} steps; the study's {bound} is {spec.episode_steps}")
 
 
+# The unit roundoff of float32 (half its machine epsilon): the tolerance of a told return is counted in it.
+FLOAT32_UNIT_ROUNDOFF = 2.0**-24
+RETURN_ABSOLUTE_TOLERANCE = 1e-9
+
+
+def return_tolerance(rewards: np.ndarray) -> float:
+    """How far a told return may be from the float64 sum of its ``rewards`` (see ``check_return_matches``)."""
+    rewards = np.asarray(rewards, dtype=float).ravel()
+    operations = (len(rewards) + 1) * FLOAT32_UNIT_ROUNDOFF
+    gamma = operations / (1.0 - operations)  # gamma_{T+1}; T <= 100 000 steps keeps it below 0.006
+    return gamma * max(1.0, float(np.sum(np.abs(rewards)))) + RETURN_ABSOLUTE_TOLERANCE
+
+
+def check_return_matches(value: float, rewards: np.ndarray, *, horizon_reward: float = 0.0) -> None:
+    """Raise ValueError unless the told return ``value`` is the sum of the trajectory's ``rewards``.
+
+    The return is the undiscounted sum of the rewards, the last reward holding everything the last step
+    earned (the horizon reward included, on an episode that reached the horizon): the GP is fitted on the
+    return and the reward model of eq. 18 on the rewards, so the two must describe the same episode.
+
+    They agree when ``|value - sum(rewards)| <= gamma_{T+1} * max(1, sum|r|) + 1e-9``, with T the number of
+    rewards, u = 2^-24 the unit roundoff of float32 and gamma_k = k u / (1 - k u). Why that much: a worker
+    in another language may hold float32 rewards and add them up in a float32 accumulator, in any order;
+    recursive summation of T numbers errs by at most gamma_{T-1} * sum|r| (Higham, *Accuracy and Stability
+    of Numerical Algorithms*, 2nd ed., 2002, eq. 4.4), and rounding the rewards and the return to float32
+    adds u * sum|r| each, so every float32 sum passes. A fixed relative tolerance would not: a float32
+    accumulator adding the constant 0.01 1000 times is 1.3e-5 off relative to the sum, since each addition
+    rounds the same way (the bound above allows 6e-5 there). The max(1, .) keeps the bound
+    meaningful when the rewards are all near 0, and the 1e-9 lets an all-zero episode pass a return of
+    -0.0 or 1e-12. Anything a float64 sum would give is far inside. A missing horizon reward, a discounted
+    sum, a mean instead of a sum or a reward left out of a 1000-step episode is far outside (for 1000 steps
+    of cart-pole's rewards of about 30, the tolerance is about 1.8).
+
+    Raises ValueError naming both numbers, their difference and the tolerance; also when ``value`` or a
+    reward is not a finite number, or when the rewards' sum overflows.
+    """
+    rewards = np.asarray(rewards, dtype=float).ravel()
+    if not np.isfinite(value):
+        raise ValueError(f"return: must be a finite number, got {value}")
+    if not np.all(np.isfinite(rewards)):
+        first = int(np.flatnonzero(~np.isfinite(rewards))[0])
+        raise ValueError(f"trajectory.rewards[{first}]: must be a finite number, got {rewards[first]}")
+    with np.errstate(over="ignore", invalid="ignore"):
+        total = float(np.sum(rewards))
+        tolerance = return_tolerance(rewards)
+    if not np.isfinite(total) or not np.isfinite(tolerance):
+        raise ValueError("trajectory.rewards: their sum is not a finite number (it overflows float64)")
+    difference = float(value) - total
+    if abs(difference) <= tolerance:
+        return
+    hint = ""
+    if horizon_reward and abs(difference + horizon_reward) <= tolerance:
+        hint = (
+            f" The difference is minus the horizon reward ({horizon_reward:.17g}): the rewards hold it, "
+            "so the return must include it too."
+        )
+    elif horizon_reward and abs(difference - horizon_reward) <= tolerance:
+        hint = (
+            f" The difference is the horizon reward ({horizon_reward:.17g}): add it to the last reward, "
+            "not only to the return."
+        )
+    raise ValueError(
+        f"return: {float(value):.17g} does not match the sum of the trajectory's {len(rewards)} rewards, "
+        f"{total:.17g} (difference {difference:.6g}, tolerance {tolerance:.3g}). The return must be the "
+        "undiscounted sum of the rewards, and the last reward holds everything the last step earned, the "
+        f"horizon reward included (on an episode that reached the horizon).{hint}"
+    )
+
+
 def compile_model_features(spec: StudySpec) -> tuple[FeatureSet, FeatureSet, FeatureSet]:
     """The transition, reward and termination feature sets of an MBOA study."""
     assert spec.model is not None
