@@ -107,6 +107,8 @@ class Overloaded(Exception):
 
 # What every transport refuses before parsing (HTTP 413, code too_large).
 MAX_REQUEST_BYTES = 64 * 1024 * 1024
+# How long what was read back of a retired study (a read of its trials, a late tell) stays in memory.
+READ_BACK_SECONDS = 10.0
 
 # The errors of this module (and of mboa.service.auth) as (status, code) in every transport's reply; most
 # specific first.
@@ -213,10 +215,14 @@ class PendingAsk:
 
 @dataclass
 class StudyState:
+    """One study in memory. A *retired* study (finished, no trial running) keeps only its spec and its
+    counts: its trials and request ids are read back from the store when something needs them, and dropped
+    again by :meth:`Studies.trim_memory`; its optimizer is gone (a finished study is never asked again)."""
+
     spec: StudySpec
     created_at: float
-    optimizer: Optimizer
-    trials: dict[int, TrialRecord] = field(default_factory=dict)
+    optimizer: Optimizer | None
+    _trials: dict[int, TrialRecord] | None = field(default_factory=dict)
     lock: threading.RLock = field(default_factory=threading.RLock)
     # Bumped by every change the optimizer sees; a suggestion computed ahead is valid for one version.
     version: int = 0
@@ -237,19 +243,59 @@ class StudyState:
     queue_lock: threading.Lock = field(default_factory=threading.Lock)
     # Request id -> trial id of every ask that carried one (rebuilt from the trials' info on start), and the
     # future of an ask with a request id that is queued or computing. Both guarded by queue_lock.
-    requests: dict[str, int] = field(default_factory=dict)
+    _requests: dict[str, int] | None = field(default_factory=dict)
     asking: dict[str, Future] = field(default_factory=dict)
     # Trial id -> how many tells and heartbeats of it have arrived and are not done: a lease never expires
     # under one of them. Guarded by queue_lock.
     arrivals: dict[int, int] = field(default_factory=dict)
     # The last ask's compute seconds: what Retry-After is based on.
     last_ask_seconds: float = 1.0
+    # Retirement: how the trials and request ids are read back from the store ((trials, requests)), when
+    # they last were, and the counts and best trial a summary gives while they are not in memory.
+    reload: Callable[[], tuple[dict[int, TrialRecord], dict[str, int]]] | None = None
+    retired: bool = False
+    loaded_at: float = 0.0
+    retired_counts: dict[str, int] = field(default_factory=dict)
+    retired_best: TrialRecord | None = None
+
+    @property
+    def trials(self) -> dict[int, TrialRecord]:
+        if self._trials is None:
+            self._read_back()
+        return self._trials
+
+    @trials.setter
+    def trials(self, trials: dict[int, TrialRecord]) -> None:
+        self._trials = trials
+
+    @property
+    def requests(self) -> dict[str, int]:
+        if self._requests is None:
+            self._read_back()
+        return self._requests
+
+    @requests.setter
+    def requests(self, requests: dict[str, int]) -> None:
+        self._requests = requests
+
+    def _read_back(self) -> None:
+        with self.lock:
+            if self._trials is None or self._requests is None:
+                self._trials, self._requests = self.reload()
+                self.loaded_at = time.monotonic()
+
+    def n_trials(self) -> int:
+        return sum(self.retired_counts.values()) if self._trials is None else len(self._trials)
 
     def count(self, state: str) -> int:
-        return sum(1 for t in self.trials.values() if t.state == state)
+        if self._trials is None:
+            return self.retired_counts.get(state, 0)
+        return sum(1 for t in self._trials.values() if t.state == state)
 
     def best(self) -> TrialRecord | None:
-        complete = [t for t in self.trials.values() if t.state == "complete"]
+        if self._trials is None:
+            return self.retired_best
+        complete = [t for t in self._trials.values() if t.state == "complete"]
         return max(complete, key=lambda t: t.value) if complete else None
 
     def finished(self) -> bool:
@@ -376,34 +422,94 @@ class Studies:
                 self._held[stored.name] = str(held)
                 continue
             spec = StudySpec.model_validate_json(stored.spec_json)
-            state = StudyState(spec, stored.created_at, Optimizer(spec))
-            trajectories = self.store.trajectories(spec.name)
             records = self.store.trials(spec.name)
-            state.trials = {t.id: t for t in records}
-            complete = sorted(
-                (t for t in records if t.state == "complete"), key=lambda t: (t.completed_at, t.id)
-            )
-            for t in complete:
-                stored_trajectory = trajectories.get(t.id)
-                episode = None
-                if stored_trajectory is not None:
-                    episode = EpisodeData(
-                        stored_trajectory.states,
-                        stored_trajectory.actions,
-                        stored_trajectory.rewards,
-                        stored_trajectory.terminated,
-                    )
-                state.optimizer.observe(t.theta, t.value, episode)
-            for t in records:
-                request_id = json.loads(t.info_json).get("request_id")
-                if request_id is not None:
-                    state.requests[request_id] = t.id
-                if t.state == "running":
-                    state.optimizer.add_running(t.id, t.theta)
-                elif t.state in ("failed", "abandoned") and not t.requeued:
-                    state.optimizer.add_running(t.id, t.theta)
-                    state.optimizer.abandon(t.id, requeue=True)
+            state = StudyState(spec, stored.created_at, None, reload=self._reader(spec.name))
+            state.trials, state.requests = self._records(records)
+            if self._retirable(state):  # finished: its trajectories are never read, it is never asked again
+                self._retire(state)
+            else:
+                state.optimizer = self._rebuilt_optimizer(spec, records)
             self._studies[spec.name] = state
+
+    def _rebuilt_optimizer(self, spec: StudySpec, records: list[TrialRecord]) -> Optimizer:
+        """The study's optimizer as its trials left it: every completed trial observed in the order it was
+        completed, the running trials running, the failed ones not yet asked again requeued."""
+        optimizer = Optimizer(spec)
+        trajectories = self.store.trajectories(spec.name)
+        complete = sorted((t for t in records if t.state == "complete"), key=lambda t: (t.completed_at, t.id))
+        for t in complete:
+            stored_trajectory = trajectories.get(t.id)
+            episode = None
+            if stored_trajectory is not None:
+                episode = EpisodeData(
+                    stored_trajectory.states,
+                    stored_trajectory.actions,
+                    stored_trajectory.rewards,
+                    stored_trajectory.terminated,
+                )
+            optimizer.observe(t.theta, t.value, episode)
+        for t in records:
+            if t.state == "running":
+                optimizer.add_running(t.id, t.theta)
+            elif t.state in ("failed", "abandoned") and not t.requeued:
+                optimizer.add_running(t.id, t.theta)
+                optimizer.abandon(t.id, requeue=True)
+        return optimizer
+
+    @staticmethod
+    def _records(records: list[TrialRecord]) -> tuple[dict[int, TrialRecord], dict[str, int]]:
+        """A study's trials by id, and the trial of every request id its asks carried."""
+        requests = {}
+        for t in records:
+            request_id = json.loads(t.info_json).get("request_id")
+            if request_id is not None:
+                requests[request_id] = t.id
+        return {t.id: t for t in records}, requests
+
+    def _reader(self, name: str) -> Callable[[], tuple[dict[int, TrialRecord], dict[str, int]]]:
+        return lambda: self._records(self.store.trials(name))
+
+    # -- memory ----------------------------------------------------------------------------------------------
+    @staticmethod
+    def _retirable(state: StudyState) -> bool:
+        """Finished, nothing running, no ask queued or computing, nothing computed ahead. Holds the lock."""
+        with state.queue_lock:
+            idle = not state.pending and not state.serving
+        return (
+            idle
+            and not state.computing
+            and state.prefetch is None
+            and state.finished()
+            and state.count("running") == 0
+        )
+
+    @staticmethod
+    def _retire(state: StudyState) -> None:
+        """Keep the counts and the best trial, drop the trials, request ids and optimizer (holds the lock)."""
+        trials = state.trials
+        counts: dict[str, int] = {}
+        for t in trials.values():
+            counts[t.state] = counts.get(t.state, 0) + 1
+        state.retired_counts, state.retired_best = counts, state.best()
+        state.trials = state.requests = None
+        state.optimizer = None
+        state.retired = True
+
+    def trim_memory(self, read_back_seconds: float = READ_BACK_SECONDS) -> list[str]:
+        """Retire the studies that are finished and idle, and drop again what was read back of retired
+        ones more than ``read_back_seconds`` ago; returns the names of the studies it retired or dropped.
+        A long-running server's memory then follows its active studies, not every trial it ever had."""
+        trimmed = []
+        for name in list(self._studies):
+            state = self._studies[name]
+            with state.lock:
+                read_back = state.retired and state._trials is not None
+                if read_back and time.monotonic() - state.loaded_at < read_back_seconds:
+                    continue
+                if read_back or (not state.retired and self._retirable(state)):
+                    self._retire(state)
+                    trimmed.append(name)
+        return trimmed
 
     # -- studies -------------------------------------------------------------------------------------------
     def create(self, spec: StudySpec) -> tuple[StudyState, bool]:
@@ -430,7 +536,7 @@ class Studies:
             except StudyExists:
                 self.store.release_study(spec.name)
                 raise Conflict(f"a study named {spec.name!r} exists in the store") from None
-            state = StudyState(spec, now, Optimizer(spec))
+            state = StudyState(spec, now, Optimizer(spec), reload=self._reader(spec.name))
             self._studies[spec.name] = state
             return state, True
 
@@ -453,7 +559,7 @@ class Studies:
                 name=name,
                 algorithm=state.spec.algorithm,
                 n_params=state.spec.n_params,
-                n_trials=len(state.trials),
+                n_trials=state.n_trials(),
                 n_complete=state.count("complete"),
                 n_running=state.count("running"),
                 best_return=None if best is None else best.value,
@@ -531,6 +637,14 @@ class Studies:
         """
         state = self.get(name)
         check_lease(lease_seconds)
+        if state.retired:  # finished for good: a repeated ask gets its trial, any other the budget's refusal
+            answer: Future = Future()
+            with state.lock:
+                if request_id is not None and request_id in state.requests:
+                    answer.set_result(state.trials[state.requests[request_id]])
+                else:
+                    answer.set_exception(self._finished_error(state))
+            return answer
         pending = PendingAsk(worker_id, lease_seconds, request_id)
         with state.queue_lock:
             if request_id is not None:
@@ -913,7 +1027,9 @@ class Studies:
             self.store.complete_trial(completed, stored)
             state.trials[trial_id] = completed
             episode = None if arrays is None else EpisodeData(*arrays, terminated)
-            if late:
+            if state.optimizer is None:  # retired: the store has the episode, and nothing is asked again
+                pass
+            elif late:
                 # A lease ran out but the episode finished after all: keep the data, and do not ask the
                 # same theta again if it is still waiting to be.
                 state.optimizer.withdraw_requeued(trial_id)
@@ -1075,7 +1191,8 @@ class Studies:
         for name in list(self._studies):
             state = self._studies[name]
             with state.lock:
-                expired += self._expire(state, self.clock())
+                if not state.retired:  # nothing runs in a retired study
+                    expired += self._expire(state, self.clock())
         return expired
 
     def trials(self, name: str, state_filter: str | None = None) -> list[TrialRecord]:
@@ -1102,11 +1219,12 @@ class Studies:
 
     # -- background ----------------------------------------------------------------------------------------
     def start_lease_watcher(self, interval: float = 1.0) -> None:
-        """A daemon thread failing expired leases every ``interval`` seconds."""
+        """A daemon thread failing expired leases every ``interval`` seconds (and trimming memory)."""
 
         def watch() -> None:
             while not self._stop.wait(interval):
                 self.expire_leases()
+                self.trim_memory()
 
         self._watcher = threading.Thread(target=watch, name="mboa-lease-watcher", daemon=True)
         self._watcher.start()
