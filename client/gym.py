@@ -141,8 +141,38 @@ def _number(value: float) -> str:
     return f"{float(value):.9g}"
 
 
+PENDULUM_ANGLE_ID = "mboa/PendulumAngle-v1"
+"""Pendulum-v1 observing (theta, theta_dot) instead of (cos theta, sin theta, theta_dot): the id
+``make_gym_env`` (and so ``mboa worker --gym``) takes for ``pendulum_angle_observation(make("Pendulum-v1"))``."""
+
+
+def pendulum_angle_observation(env: Any) -> Any:
+    """A Pendulum-v1 environment that observes ``(angle_normalize(theta), theta_dot)``, float64.
+
+    The values are read from the environment's own state (``env.unwrapped.state``) and normalized by
+    Gymnasium's ``angle_normalize``, so the angle is exactly the one Pendulum's reward is computed on, in
+    [-pi, pi), and the speed exactly its (clipped) theta_dot; the dynamics, rewards and time limit are
+    Pendulum's, unchanged. Declare the angle periodic (period 2 pi) and the speed bounded by 8 in the spec.
+    """
+    from gymnasium import spaces
+    from gymnasium.envs.classic_control.pendulum import angle_normalize
+    from gymnasium.wrappers import TransformObservation
+
+    pendulum = env.unwrapped
+    high = np.array([np.pi, float(pendulum.max_speed)])
+
+    def observe(_observation: Any) -> np.ndarray:
+        theta, theta_dot = pendulum.state
+        return np.array([angle_normalize(theta), theta_dot], dtype=np.float64)
+
+    return TransformObservation(env, observe, spaces.Box(-high, high, dtype=np.float64))
+
+
 def make_gym_env(env_id: str, spec: StudySpec, **kwargs) -> GymAdapter:
-    """``gymnasium.make(env_id, **kwargs)`` wrapped for the study."""
+    """``gymnasium.make(env_id, **kwargs)`` wrapped for the study; ``PENDULUM_ANGLE_ID``
+    (``mboa/PendulumAngle-v1``) is Pendulum-v1 with ``pendulum_angle_observation``."""
     import gymnasium
 
+    if env_id == PENDULUM_ANGLE_ID:
+        return GymAdapter(pendulum_angle_observation(gymnasium.make("Pendulum-v1", **kwargs)), spec)
     return GymAdapter(gymnasium.make(env_id, **kwargs), spec)
