@@ -656,3 +656,59 @@ class StudySummary(_Strict):
 
 class StudyView(StudySummary):
     spec: StudySpec
+
+
+# beta (eq. 16) below LOW_BETA for LOW_BETA_ASKS asks in a row: the model is not being used (the diagnostics'
+# warning and the worker's, ``mboa.client.worker.BetaWatch``).
+LOW_BETA = 0.1
+LOW_BETA_ASKS = 5
+DIAGNOSTICS_PATH = "/v1/studies/{name}/diagnostics"
+
+
+class ModelDiagnostics(_Strict):
+    """How well a study's learned model (eq. 18) fits and predicts, and how much the GP uses it (beta):
+    the reply of GET /v1/studies/{name}/diagnostics (``DIAGNOSTICS_PATH``). ``None`` where there is not yet
+    enough to compute (fewer than 2 episodes, fewer than 3 trials with a recorded m, no model section)."""
+
+    study: str = Field(description="the study's name")
+    n_episodes: int = Field(description="stored episodes with at least one step (the model's data)")
+    n_transitions: int = Field(description="their steps: the transitions the one-step errors are measured on")
+    folds: int | None = Field(
+        default=None,
+        description="K of the K-fold cross-validation over episodes (K = n_episodes up to 5: leave one "
+        "episode out); None with fewer than 2 episodes",
+    )
+    state_rmse: list[float | None] | None = Field(
+        default=None,
+        description="per state dimension, the root mean squared held-out one-step error of the transition "
+        "model (eq. 18): the model fitted without an episode predicts its next states (wrapped and clipped "
+        "as a rollout does; a periodic dimension's error is the wrapped difference); null where it is not "
+        "finite (a diverging fit)",
+    )
+    no_change_rmse: list[float | None] | None = Field(
+        default=None,
+        description="per state dimension, the same error of the naive prediction s' = s, for scale: a model "
+        "error near it means the features do not capture that dimension's dynamics",
+    )
+    reward_rmse: float | None = Field(
+        default=None,
+        description="the reward model's (eq. 18) held-out root mean squared error on the observed steps it "
+        "is fitted on (not those a termination rule ended; the horizon reward taken off the last step)",
+    )
+    model_return_correlation: float | None = Field(
+        default=None,
+        description="Pearson correlation of the model's predicted return m(theta) (eq. 11), recorded when "
+        "each trial was asked, with the trial's realized return; None with fewer than 3 such trials or "
+        "constant values",
+    )
+    n_model_returns: int = Field(
+        default=0, description="the complete trials with a recorded m(theta): the correlation's sample size"
+    )
+    beta_recent: list[float] = Field(
+        default_factory=list,
+        description="beta of eq. 16 (the weight of m in the GP's prior mean, clipped to [0, 1]) at the "
+        "study's last asks that fitted it, oldest first",
+    )
+    warnings: list[str] = Field(
+        default_factory=list, description="what the numbers above say, in plain sentences"
+    )

@@ -28,7 +28,7 @@ from typing import Any, Protocol, TypeVar
 import numpy as np
 
 from mboa.client.policies import Policy
-from mboa.client.schema import StudySpec, Trajectory, Trial
+from mboa.client.schema import DIAGNOSTICS_PATH, LOW_BETA, LOW_BETA_ASKS, StudySpec, Trajectory, Trial
 from mboa.client.spool import Spool, SpooledTell
 from mboa.client.study import ServiceError, ServiceUnavailableError, StudyFinishedError, new_request_id
 
@@ -171,6 +171,39 @@ class Patience:
             self._sleep(pause)
 
 
+class BetaWatch:
+    """Says when beta has stayed below ``LOW_BETA`` for ``LOW_BETA_ASKS`` asks in a row, once per stretch.
+
+    beta (eq. 16, clipped to [0, 1]) is the weight of the model's predicted return m(theta) (eq. 11) in the
+    GP's prior mean (eq. 12); near 0 the model is not being used and MBOA searches as BOA does. ``observe``
+    takes the beta of each ask (``Trial.beta``; None for an ask that fitted none: the initial design, a
+    requeued theta, a BOA study, which neither extends nor ends a stretch) and returns the warning on the
+    ask that completes a stretch, None otherwise; a beta of at least ``LOW_BETA`` ends the stretch, so a
+    later one is reported again.
+    """
+
+    def __init__(self, study: str, threshold: float = LOW_BETA, asks: int = LOW_BETA_ASKS):
+        self.study, self.threshold, self.asks = study, threshold, asks
+        self._low: list[float] = []
+
+    def observe(self, beta: float | None) -> str | None:
+        if beta is None:
+            return None
+        if not beta < self.threshold:
+            self._low = []
+            return None
+        self._low.append(float(beta))
+        if len(self._low) != self.asks:
+            return None
+        betas = ", ".join(f"{b:.3g}" for b in self._low)
+        return (
+            f"beta has stayed below {self.threshold} for {self.asks} asks in a row on study {self.study} "
+            f"({betas}): the model is not being used, so MBOA searches as BOA does; see GET "
+            f"{DIAGNOSTICS_PATH.format(name=self.study)} for the model's held-out one-step errors and the "
+            "correlation of its predicted returns with the realized ones"
+        )
+
+
 class _Heartbeat:
     """Extends a trial's lease every ``interval`` seconds until stopped (at once too, with ``at_once``);
     ``extended_at`` is the ``time.monotonic()`` of the last extension (or of the start)."""
@@ -263,6 +296,9 @@ def run_worker(
         worker left there for this study are sent first (``on_replayed`` is called for each). None: they
         wait in memory only, and are lost with the process.
 
+    When beta has stayed below 0.1 for five of this worker's asks in a row, it logs a warning (once per
+    stretch, :class:`BetaWatch`) pointing at the study's diagnostics.
+
     Returns the trials this worker completed (not those sent from the spool). Raises what the server
     refuses for good (a 4xx reply: a wrong spec, token or secret); never gives up on a server that is away.
     """
@@ -276,11 +312,15 @@ def run_worker(
     if spool is not None:
         send_spooled(study, spool, on_replayed)
     told: list[Trial] = []
+    beta_watch = BetaWatch(study.name)
     while episodes is None or len(told) < episodes:
         try:
             trial, waited = _ask(study, endpoint, worker_id, lease_seconds)
         except StudyFinishedError:
             break
+        low_beta = beta_watch.observe(trial.beta)
+        if low_beta is not None:
+            log.warning("%s", low_beta)  # mboa worker logs warnings to stderr
         beat = _Heartbeat(lambda t=trial: study.heartbeat(t), lease_seconds / 3, trial.id, at_once=waited)
         try:
             with beat:
