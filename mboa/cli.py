@@ -7,6 +7,7 @@ This is the one module that ties the parts together (the server, the tasks of ``
 from __future__ import annotations
 
 import argparse
+import gc
 import importlib.util
 import ipaddress
 import json
@@ -290,6 +291,11 @@ def serve(args: argparse.Namespace) -> int:
 
     app = create_app(studies, authenticator=authenticator, allowed_hosts=hosts)
     config = uvicorn.Config(app, host=host.strip("[]"), port=int(port), log_level=args.log_level)
+    # Everything imported and loaded so far lives as long as the server: out of the cyclic collector's
+    # reach, so that a full collection scans only what serving creates. Without this each one scanned the
+    # ~90 000 objects of the imported libraries and held the GIL for 40-50 ms (measured), the /healthz p99.
+    gc.collect()
+    gc.freeze()
     try:
         Server(config).run()
     finally:
