@@ -49,6 +49,7 @@ ROUTES: dict[str, tuple[str, str]] = {
     "ask": ("POST", "/v1/studies/{name}/ask"),
     "add": ("POST", "/v1/studies/{name}/trials"),
     "best": ("GET", "/v1/studies/{name}/best"),
+    "diagnostics": ("GET", "/v1/studies/{name}/diagnostics"),
     "trials": ("GET", "/v1/studies/{name}/trials"),
     "trial": ("GET", "/v1/studies/{name}/trials/{trial_id}"),
     "tell": ("POST", "/v1/studies/{name}/trials/{trial_id}/tell"),

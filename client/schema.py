@@ -619,6 +619,10 @@ class Trial(_Strict):
     completed_at: float | None = None
     requeued_from: int | None = None
     beta: float | None = None
+    # At ask time (acquisition only): m(theta) of eq. 11, and the GP's posterior mean and sd (eq. 12-13).
+    model_mean: float | None = None
+    predicted_mean: float | None = None
+    predicted_sd: float | None = None
     ask_seconds: float | None = None  # the optimizer's compute time for this theta
     prefetched: bool | None = None  # computed in the background after the last tell, before this ask
     source: str | None = None  # "initial", "random", "requeued", "acquisition" or "user"

@@ -33,6 +33,7 @@ from mboa.client.schema import (
     AskRequest,
     FailRequest,
     HeartbeatRequest,
+    ModelDiagnostics,
     StudySpec,
     StudySummary,
     StudyView,
@@ -50,6 +51,7 @@ Operation = Literal[
     "ask",
     "add",
     "best",
+    "diagnostics",
     "trials",
     "trial",
     "tell",
@@ -304,6 +306,10 @@ class Study:
     def summary(self) -> StudyView:
         """Counts, the best return so far and the spec."""
         return StudyView.model_validate(self._request("get"))
+
+    def diagnostics(self) -> ModelDiagnostics:
+        """How well the study's learned model fits its episodes, and whether the GP uses it (beta)."""
+        return ModelDiagnostics.model_validate(self._request("diagnostics"))
 
 
 _ZENOH_ENDPOINT = re.compile(r"^[a-z][a-z0-9+-]*/\S+$")

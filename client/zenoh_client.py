@@ -230,7 +230,7 @@ class ZenohTransport:
             raise_for_error(422, "invalid", f"invalid study name {name!r}")
         if operation == "get":
             return study_key(name)
-        if operation in ("create", "ask", "add", "best", "trials"):
+        if operation in ("create", "ask", "add", "best", "diagnostics", "trials"):
             return study_key(name, operation)
         return study_key(name, "trials", int(trial_id), *(() if operation == "trial" else (operation,)))
 

@@ -38,13 +38,15 @@ import sys
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager, suppress
+from typing import Any, TypeVar
 
 from mboa.client.schema import StudySpec
 from mboa.service.optimizer.mboa import Optimizer, OptimizerState, Suggestion
 
 log = logging.getLogger("mboa.compute")
+T = TypeVar("T")
 
 MAX_REPLICAS = 64  # per worker process: the studies whose replicas it keeps
 PAUSE_SECONDS = 0.02  # how often paused work computed ahead looks again
@@ -183,6 +185,26 @@ class Compute:
                     members.close()  # closed early: the process stops computing before it is free
                     self._check_in(worker)
 
+    def call(self, function: Callable[..., T], *args: Any) -> T:
+        """``function(*args)`` in a worker process (or this thread): other numerics of the server, such as the
+        model diagnostics, kept off its threads too. ``function`` is the server's own, never a client's."""
+        if not self._workers:
+            return function(*args)
+        for attempt in range(2):
+            worker = self._check_out(None)
+            try:
+                return worker.call(function, args)
+            except ComputeError:
+                self._replace(worker)
+                worker = None
+                if attempt:
+                    raise
+                log.warning("a compute process died; computing again on its replacement")
+            finally:
+                if worker is not None:
+                    self._check_in(worker)
+        raise AssertionError("unreachable")
+
     def ask_ahead(self, study: str, snapshot: Optimizer, key: int, control: AheadControl) -> Suggestion:
         """One suggestion computed ahead: it pauses while asks compute until ``control`` promotes it."""
         return next(iter(self.iter_batch(study, snapshot, [key], control)))
@@ -199,7 +221,7 @@ class Compute:
         _pause_while(lambda: _checkpoint(self._asks_computing, ahead.cancelled, True, ahead.promoted))
 
     # -- worker processes ----------------------------------------------------------------------------------
-    def _check_out(self, study: str) -> _Worker:
+    def _check_out(self, study: str | None) -> _Worker:
         with self._idle_changed:
             while not self._idle:
                 if self._closed:
@@ -296,13 +318,24 @@ class _Worker:
                 self.flags[CANCEL] = 1
                 self._drain(study)
 
+    def call(self, function: Callable[..., T], args: tuple) -> T:
+        self.flags[CANCEL] = self.flags[AHEAD] = self.flags[PROMOTED] = 0
+        try:
+            self.connection.send(("call", function, args))
+        except (BrokenPipeError, OSError) as error:
+            raise ComputeError(f"the compute process {self.process.pid} is gone") from error
+        kind, payload = self._receive()
+        if kind == "error":
+            raise payload[0]
+        return payload
+
     def _send(self, study: str, snapshot: Optimizer, keys: Sequence[int], held: int | None) -> None:
         if held is not None and held > snapshot.n_complete:  # it holds a later state than this snapshot's
             held = None
         spec_json = snapshot.spec.model_dump_json() if held is None else None
         state = snapshot.state_since(0 if held is None else held)
         try:
-            self.connection.send((study, spec_json, state, list(keys)))
+            self.connection.send(("batch", study, spec_json, state, list(keys)))
         except (BrokenPipeError, OSError) as error:
             raise ComputeError(f"the compute process {self.process.pid} is gone") from error
 
@@ -368,10 +401,19 @@ def _worker_main(connection, flags, asks_computing) -> None:
 
     while True:
         try:
-            study, spec_json, state, keys = connection.recv()
+            kind, *message = connection.recv()
         except (EOFError, OSError):
             return
-        _serve(connection, replicas, study, spec_json, state, keys, checkpoint)
+        if kind == "batch":
+            _serve(connection, replicas, *message, checkpoint)
+            continue
+        function, args = message  # "call"
+        try:
+            result = function(*args)
+        except Exception as error:
+            connection.send(("error", (_picklable(error), None)))
+        else:
+            connection.send(("result", result))
 
 
 def _serve(connection, replicas, study: str, spec_json, state: OptimizerState, keys, checkpoint) -> None:

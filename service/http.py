@@ -75,6 +75,7 @@ from mboa.client.schema import (
     ErrorBody,
     FailRequest,
     HeartbeatRequest,
+    ModelDiagnostics,
     StudySpec,
     StudySummary,
     StudyView,
@@ -786,6 +787,19 @@ def create_app(
         if trial is None:
             raise TrialNotFound(f"study {name!r} has no complete trial yet")
         return trial_view(trial)
+
+    @app.get(
+        "/v1/studies/{name}/diagnostics",
+        tags=["studies"],
+        response_model=ModelDiagnostics,
+        responses=errors(401, 403, 404, 422),
+        dependencies=[reads],
+    )
+    def diagnostics(name: str = StudyName):
+        """How well the study's learned model (eq. 18) predicts its stored episodes, held out, per state
+        dimension; the correlation of m(theta) (eq. 11) at ask time with the realized returns; the last
+        asks' beta (eq. 16); and warnings in plain sentences."""
+        return studies.diagnostics(name)
 
     _document_tell_body(app)
     return app

@@ -54,17 +54,20 @@ import numpy as np
 
 from mboa.client.schema import (
     MIN_LEASE_SECONDS,
+    ModelDiagnostics,
     StudySpec,
     StudySummary,
     StudyView,
     Trajectory,
     Trial,
     check_episode_steps,
+    check_return_matches,
     check_trajectory_fits,
 )
 from mboa.service.auth import Forbidden, Unauthorized
 from mboa.service.compute import AheadControl, Compute
 from mboa.service.optimizer import Optimizer
+from mboa.service.optimizer.diagnostics import model_diagnostics
 from mboa.service.optimizer.mboa import SAME_THETA_TOLERANCE, Suggestion
 from mboa.service.optimizer.models import EpisodeData
 from mboa.service.store import Store, StoredTrajectory, StudyExists, StudyHeld, TrialRecord
@@ -355,6 +358,9 @@ def trial_view(trial: TrialRecord, reveal_secret: bool = False) -> Trial:
         completed_at=trial.completed_at,
         requeued_from=trial.requeued_from,
         beta=info.get("beta"),
+        model_mean=info.get("model_mean"),
+        predicted_mean=info.get("predicted_mean"),
+        predicted_sd=info.get("predicted_sd"),
         ask_seconds=info.get("seconds"),
         prefetched=info.get("prefetched"),
         source=info.get("source"),
@@ -994,6 +1000,14 @@ class Studies:
         if not np.isfinite(value):
             raise InvalidRequest(f"return: must be a finite number, got {value}")
         arrays = None if trajectory is None else trajectory.arrays()
+        if arrays is not None:
+            model = state.spec.model
+            try:
+                check_return_matches(
+                    value, arrays[2], horizon_reward=0.0 if model is None else model.horizon_reward
+                )
+            except ValueError as error:
+                raise InvalidRequest(str(error)) from None
         terminated = None if trajectory is None else trajectory.terminated
         with state.lock:
             trial = self._trial(state, trial_id)
@@ -1216,6 +1230,25 @@ class Studies:
         state = self.get(name)
         with state.lock:
             return state.best()
+
+    def diagnostics(self, name: str) -> ModelDiagnostics:
+        """The study's model diagnostics (``model_diagnostics``: held-out one-step errors of eq. 18, the
+        correlation of m(theta) at ask time with the returns, the last betas), computed like an ask, off
+        the server's threads, on its completed trials and their stored episodes."""
+        state = self.get(name)
+        with state.lock:
+            trials = sorted(state.trials.values(), key=lambda t: t.id)
+        complete = sorted((t for t in trials if t.state == "complete"), key=lambda t: (t.completed_at, t.id))
+        stored = self.store.trajectories(name)
+        episodes = [
+            EpisodeData(s.states, s.actions, s.rewards, s.terminated)
+            for s in (stored.get(t.id) for t in complete)
+            if s is not None
+        ]
+        infos = {t.id: json.loads(t.info_json) for t in trials}
+        model_returns = [(infos[t.id].get("model_mean"), t.value) for t in complete]
+        betas = [infos[t.id].get("beta") for t in trials]
+        return self._compute.call(model_diagnostics, state.spec, episodes, model_returns, betas)
 
     # -- background ----------------------------------------------------------------------------------------
     def start_lease_watcher(self, interval: float = 1.0) -> None:

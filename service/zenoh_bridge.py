@@ -12,6 +12,7 @@ mboa/studies/{name}/create                  StudySpec (its name is {name})      
 mboa/studies/{name}/ask                     AskRequest, or none                  Trial (running, its secret)
 mboa/studies/{name}/add                     AddTrialRequest                      Trial (running, its secret)
 mboa/studies/{name}/best                    none                                 Trial (404 while none)
+mboa/studies/{name}/diagnostics             none                                 ModelDiagnostics
 mboa/studies/{name}/trials[?state=S]        none                                 list of Trial
 mboa/studies/{name}/trials/{id}             none                                 Trial
 mboa/studies/{name}/trials/{id}/tell        binary tell (or TellRequest JSON)    Trial (complete)
@@ -127,7 +128,14 @@ log = logging.getLogger("mboa.zenoh")
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 TRIAL_STATES = ("running", "complete", "failed", "abandoned")
 # The action (mboa.service.auth) each operation needs; a key's last chunk names the operation.
-STUDY_ACTIONS = {"create": "create", "ask": "run", "add": "run", "best": "read", "trials": "read"}
+STUDY_ACTIONS = {
+    "create": "create",
+    "ask": "run",
+    "add": "run",
+    "best": "read",
+    "diagnostics": "read",
+    "trials": "read",
+}
 TRIAL_ACTIONS = {None: "read", "trajectory": "read", "tell": "run", "heartbeat": "run", "fail": "run"}
 _JSON = "application/json"
 
@@ -411,6 +419,8 @@ class ZenohBridge:
                 name, request.theta, request.worker_id, request.lease_seconds, request.request_id
             )
             return self._created(name, request.worker_id, trial)
+        if operation == "diagnostics":
+            return _json(studies.diagnostics(name))
         if operation == "best":
             trial = studies.best(name)
             if trial is None:
