@@ -107,7 +107,7 @@ def test_the_learned_model_is_pendulums_equations_on_real_transitions():
     spec = load_spec("pendulum-v1.json")
     thetas = np.random.default_rng(1).uniform(-1, 1, (8, spec.n_params))
     episodes = pendulum_episodes(spec, thetas, seed=2)
-    # Episodes that never reach the speed limit (see the xfail below for those that do).
+    # Episodes that never reach the speed limit (the test below fits those that do).
     free = [e for e in episodes if not reaches_the_speed_limit(e)]
     assert len(free) >= 3
     model, space = fitted_model(spec, free)
@@ -139,12 +139,9 @@ def test_the_learned_model_is_pendulums_equations_on_real_transitions():
     np.testing.assert_allclose(model.reward(s, a, predicted), true_reward, atol=1e-4)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="learn_model (service/optimizer/models.py) fits eq. 18 on every step, those where the environment "
-    "clipped a bounded dimension included: on Pendulum the steps at the speed limit 8 bias the weights",
-)
 def test_steps_at_the_speed_limit_do_not_bias_the_fit():
+    """Steps the environment clipped at the speed limit are left out of eq. 18's fit (learn_model): with
+    them, the sin(theta) weight of the speed's change came out 0.507 and a's 0.105 (truth 0.75, 0.15)."""
     spec = load_spec("pendulum-v1.json")
     thetas = np.random.default_rng(1).uniform(-1, 1, (8, spec.n_params))
     episodes = pendulum_episodes(spec, thetas, seed=2)

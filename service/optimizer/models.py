@@ -117,6 +117,20 @@ class StateSpace:
                 states = np.where(stopped, 0.0, states)
         return states
 
+    def at_bound(self, states: np.ndarray) -> np.ndarray:
+        """Whether each state (..., S) has a bounded dimension on its bound, shape (...,): where the
+        environment clipped (its clip lands on the bound exactly; a relative 1e-12 allows for a worker's
+        rounding)."""
+        if not len(self.bounded_dimensions):
+            return np.zeros(states.shape[:-1], dtype=bool)
+        values = states[..., self.bounded_dimensions]
+        with np.errstate(invalid="ignore"):  # an absent bound is infinite: never reached
+            tolerance = 1e-12 * np.maximum(1.0, np.abs(np.where(np.isfinite(self.low), self.low, 0.0)))
+            low = values <= self.low + tolerance
+            tolerance = 1e-12 * np.maximum(1.0, np.abs(np.where(np.isfinite(self.high), self.high, 0.0)))
+            high = values >= self.high - tolerance
+        return np.any(low | high, axis=-1)
+
     def contains(self, states: np.ndarray) -> np.ndarray:
         """Whether each state (..., S) is inside the declared ranges and bounds, shape (...,)."""
         inside = np.ones(states.shape[:-1], dtype=bool)
@@ -211,7 +225,12 @@ def learn_model(
     """LearnModel(D) of Algorithm 2, step 2: fit eq. 18 to every stored transition.
 
     With a ``state_space``, the target s' - s of each periodic dimension is wrapped into [-period/2,
-    period/2) before the least squares. Raises ValueError when the episodes hold no transition at all.
+    period/2) before the least squares, and the steps that ended on a declared bound are left out of the
+    transition fit: the environment clipped them (Pendulum's speed limit, mountain car's wall), so their
+    change is not the linear law's, and fitted they would bias every weight toward a weaker system (on
+    Pendulum-v1, the sin(theta) weight of the speed's change came out 0.51 where the truth is 0.75). The
+    rollouts clip those states again (``StateSpace.project``). When every step ended on a bound, all are
+    fitted. Raises ValueError when the episodes hold no transition at all.
     """
     episodes = [e for e in episodes if len(e.rewards) > 0]
     if not episodes:
@@ -219,10 +238,15 @@ def learn_model(
     s, a, s_next, r, reward_mask = stack_transitions(episodes, horizon, horizon_reward)
     f = transition_features(s=s, a=a)
     change = s_next - s  # the target of eq. 18
+    fitted_f, fitted_change = f, change
     if state_space is not None:
         change = state_space.wrap_change(change)
-    W = ridge_least_squares(f, change, ridge).T
-    transition_residual = np.sqrt(np.mean((f @ W.T - change) ** 2, axis=0))
+        clipped = state_space.at_bound(s_next)
+        fitted_f, fitted_change = f, change
+        if clipped.any() and not clipped.all():
+            fitted_f, fitted_change = f[~clipped], change[~clipped]
+    W = ridge_least_squares(fitted_f, fitted_change, ridge).T
+    transition_residual = np.sqrt(np.mean((fitted_f @ W.T - fitted_change) ** 2, axis=0))
     if reward_mask.any():
         g = reward_features(s=s[reward_mask], a=a[reward_mask], s_next=s_next[reward_mask])
         w_r = ridge_least_squares(g, r[reward_mask], ridge)
