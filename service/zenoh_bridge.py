@@ -472,14 +472,16 @@ class ZenohBridge:
         return encode_tell(None, trajectory), "application/octet-stream"
 
     def _tell_request(self, name: str, payload: bytes) -> TellRequest:
-        """A tell's payload decoded, after the checks that need no decoding: a binary tell's step count
-        (from its header) against the study's episodes, a JSON tell's size against what they can need."""
+        """A tell's payload decoded, after the checks that need no decoding, in the order HTTP makes them: its
+        size against what the study's episodes can need (413), then a binary tell's step count (from its
+        header) against the study's episodes (422)."""
+        limit = self.studies.max_tell_bytes(name)
+        if len(payload) > limit:
+            kind = "binary" if is_binary(payload) else "JSON"
+            raise TooLarge(f"a {kind} tell of {len(payload)} bytes; this study's tells need at most {limit}")
         if is_binary(payload):
             self.studies.check_tell_steps(name, header_steps(read_header(payload)))
             return decode_tell(payload)
-        limit = self.studies.max_tell_bytes(name)
-        if len(payload) > limit:
-            raise TooLarge(f"a JSON tell of {len(payload)} bytes; this study's tells need at most {limit}")
         return _parse(TellRequest, payload)
 
     # -- liveliness ----------------------------------------------------------------------------------------

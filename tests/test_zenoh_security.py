@@ -12,6 +12,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import zenoh
 
@@ -550,3 +551,26 @@ def test_an_ask_whose_reply_is_lost_is_sent_again_with_its_request_id_and_the_to
     with pytest.raises(zenoh.ZError) as refused:
         ZenohClient(endpoint, config_file=bad, retry_seconds=30)
     assert str(bad) in str(refused.value) and time.monotonic() - started < 5
+
+
+def test_an_oversized_binary_tell_is_413_and_a_too_long_small_one_422_as_over_http(zenoh_server):
+    """A tell whose size is over what the study's episodes can need is refused by its size (413, as an HTTP
+    body with that Content-Length is), one of more steps than the study's episodes by its header (422)."""
+    from mboa.client.schema import Trajectory
+    from mboa.sims.cartpole import preset
+
+    spec = preset(name="short", algorithm="boa", model=None, max_episode_steps=10)
+    with ZenohClient(zenoh_server.zenoh_endpoint) as client:
+        study = client.create_study(spec)
+        trial = study.ask(worker_id="w")
+        for steps, status in [(100_000, 413), (11, 422)]:
+            long = Trajectory.from_arrays(
+                np.zeros((steps + 1, 4)), np.zeros((steps, 1)), np.zeros(steps), False
+            )
+            with pytest.raises(ServiceError) as refused:
+                study.tell(trial, 0.0, long)
+            assert refused.value.status == status, str(refused.value)
+        assert study.trial(trial).state == "running"
+        short = Trajectory.from_arrays(np.zeros((11, 4)), np.zeros((10, 1)), np.zeros(10), False)
+        assert study.tell(trial, 0.0, short).state == "complete"
+    assert trajectory_rows(zenoh_server.db_path, "short") == 1
