@@ -264,13 +264,18 @@ def json_tell_body(
         states = "[" + ",".join(["[" + ",".join(["0.0"] * width) + "]"] * (steps + 1)) + "]"
         actions = "[" + ",".join(["[0.0]"] * steps) + "]"
         rewards = "[" + ",".join(["0.0"] * steps) + "]"
+        total = 0.0
     else:
         rng = np.random.default_rng(seed)
         states = json.dumps(rng.normal(size=(steps + 1, width)).tolist())
         actions = json.dumps(rng.normal(size=(steps, 1)).tolist())
-        rewards = json.dumps(rng.normal(size=steps).tolist())
+        reward_values = rng.normal(size=steps)
+        rewards, total = json.dumps(reward_values.tolist()), float(np.sum(reward_values))
     trajectory = f'{{"states":{states},"actions":{actions},"rewards":{rewards},"terminated":false}}'
-    return f'{{"return":1.0,"secret":{json.dumps(secret)},"trajectory":{trajectory}}}'.encode()
+    # The return is the rewards' sum, as the server requires of every tell.
+    return (
+        f'{{"return":{json.dumps(total)},"secret":{json.dumps(secret)},"trajectory":{trajectory}}}'.encode()
+    )
 
 
 def binary_tell_body(steps: int, secret: str | None) -> bytes:
@@ -280,7 +285,7 @@ def binary_tell_body(steps: int, secret: str | None) -> bytes:
     trajectory = Trajectory.from_checked_arrays(
         np.zeros((steps + 1, 4)), np.zeros((steps, 1)), np.zeros(steps), False
     )
-    return encode_tell(1.0, trajectory, secret=secret)
+    return encode_tell(0.0, trajectory, secret=secret)  # the sum of its (zero) rewards
 
 
 JSON = {"Content-Type": "application/json"}

@@ -47,6 +47,7 @@ class Run:
     reevaluated: list[float] = field(default_factory=list)
     luckiest_theta: np.ndarray | None = None  # the theta of the highest single episode return
     luckiest_reevaluated: list[float] = field(default_factory=list)
+    diagnostics: object | None = None  # MBOA: the ModelDiagnostics a user gets from the study at its end
 
     @property
     def reevaluated_mean(self) -> float:
@@ -70,6 +71,8 @@ def run(algorithm: str, seed: int, episodes: int, reevaluate: int, spec_path: Pa
     from mboa.client.policies import Policy
     from mboa.client.worker import run_episode
     from mboa.service.optimizer import Optimizer
+    from mboa.service.optimizer.diagnostics import model_diagnostics
+    from mboa.service.optimizer.mboa import episode_from
 
     spec = load_spec(algorithm, seed, spec_path)
     optimizer = Optimizer(spec)
@@ -77,16 +80,21 @@ def run(algorithm: str, seed: int, episodes: int, reevaluate: int, spec_path: Pa
     env = make_gym_env(PENDULUM_ANGLE_ID, spec)
     rng = np.random.default_rng([seed, 7])
     record = Run(algorithm, seed)
-    thetas = []
+    thetas, played = [], []
     for _ in range(episodes):
         suggestion = optimizer.ask()
         ret, trajectory = run_episode(env, policy, suggestion.theta, rng, spec.model.horizon)
         optimizer.tell(suggestion.key, ret, trajectory)
         thetas.append(np.asarray(suggestion.theta))
+        played.append(episode_from(trajectory))
         record.returns.append(float(ret))
         record.beta.append(suggestion.info.beta)
         record.model_mean.append(suggestion.info.model_mean)
         record.ask_seconds.append(suggestion.info.seconds)
+    if algorithm == "mboa":  # what GET /v1/studies/{name}/diagnostics gives for the same study
+        record.diagnostics = model_diagnostics(
+            spec, played, list(zip(record.model_mean, record.returns, strict=True)), record.beta
+        )
     record.best_theta = recommend(optimizer)
     record.luckiest_theta = thetas[int(np.argmax(record.returns))]
     for theta, into in (
@@ -201,6 +209,42 @@ def report(runs: dict[str, list[Run]], episodes: int, reevaluate: int) -> list[s
         f"{np.median(per_seed):.2f} (min {np.min(per_seed):.2f}); mean absolute error "
         f"{np.mean(np.abs(pairs[:, 0] - pairs[:, 1])):.1f}."
     )
+    lines += diagnostics_report(runs["mboa"])
+    return lines
+
+
+def diagnostics_report(runs: list[Run]) -> list[str]:
+    """The model diagnostics each MBOA study shows its user at its end (GET /v1/studies/{name}/diagnostics),
+    per seed, and the whole reply of the first seed's."""
+    lines = [
+        "",
+        f"### The model diagnostics a user sees (`GET /v1/studies/{{name}}/diagnostics`), after {len(runs[0].returns)} "
+        "episodes",
+        "",
+        "Held-out one-step RMSE of the learned model (K-fold over episodes) per state dimension (angle, speed), "
+        "against predicting no change; the reward model's; the correlation of m(theta) with the returns; the "
+        "warnings.",
+        "",
+        "| seed | angle RMSE (no change) | speed RMSE (no change) | reward RMSE | m-return correlation | warnings |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in runs:
+        d = r.diagnostics
+        angle, speed = d.state_rmse
+        naive_angle, naive_speed = d.no_change_rmse
+        correlation = "-" if d.model_return_correlation is None else f"{d.model_return_correlation:.2f}"
+        lines.append(
+            f"| {r.seed} | {angle:.2e} ({naive_angle:.2e}) | {speed:.2e} ({naive_speed:.2e}) | "
+            f"{d.reward_rmse:.2e} | {correlation} | {len(d.warnings)} |"
+        )
+    lines += [
+        "",
+        f"The reply for seed {runs[0].seed}:",
+        "",
+        "```json",
+        runs[0].diagnostics.model_dump_json(indent=2),
+        "```",
+    ]
     return lines
 
 

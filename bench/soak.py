@@ -214,7 +214,7 @@ def _worker_thread(kind, address, worker_id, lane, tally, go, stop, options) -> 
                     policy = Policy(study.spec.policy)
                     ret, episode = run_episode(env, policy, np.asarray(trial.theta), rng, 1000)
                 else:
-                    ret, episode = float(rng.normal()), trajectory
+                    ret, episode = float(np.sum(trajectory.arrays()[2])), trajectory  # its rewards' sum
                 telling = time.monotonic()
                 study.tell(trial, ret, episode)
                 now = time.monotonic()
@@ -605,6 +605,7 @@ def main(argv: list[str] | None = None) -> int:
             "soak"
             + (f"-nice-{args.workers_nice}" if args.workers_nice else "")
             + ("" if args.mboa_workers else "-boa")
+            + (f"-{args.cheap_trials}-trials" if args.cheap_trials != 1000 else "")
         )
         write_section(args.out, key, text)
     return 0

@@ -147,11 +147,12 @@ def long_tells(transport: str, url: str, endpoint: str, name: str, repeats: int)
     latencies = []
     with open_client(transport, url, endpoint) as client:
         study = client.create_study(spec)
-        study.tell(study.ask(worker_id="warm"), 1.0, trajectory)
-        for r in range(repeats):
+        total = float(np.sum(trajectory.arrays()[2]))  # a tell's return is its rewards' sum
+        study.tell(study.ask(worker_id="warm"), total, trajectory)
+        for _ in range(repeats):
             trial = study.ask(worker_id="w")
             started = time.perf_counter()
-            study.tell(trial, float(r), trajectory)
+            study.tell(trial, total, trajectory)
             latencies.append(time.perf_counter() - started)
     if transport == "http":
         body = TellRequest(return_=1.0, trajectory=trajectory).model_dump(mode="json", by_alias=True)

@@ -1000,14 +1000,6 @@ class Studies:
         if not np.isfinite(value):
             raise InvalidRequest(f"return: must be a finite number, got {value}")
         arrays = None if trajectory is None else trajectory.arrays()
-        if arrays is not None:
-            model = state.spec.model
-            try:
-                check_return_matches(
-                    value, arrays[2], horizon_reward=0.0 if model is None else model.horizon_reward
-                )
-            except ValueError as error:
-                raise InvalidRequest(str(error)) from None
         terminated = None if trajectory is None else trajectory.terminated
         with state.lock:
             trial = self._trial(state, trial_id)
@@ -1022,8 +1014,12 @@ class Studies:
             if trajectory is None and state.spec.algorithm == "mboa":
                 raise InvalidRequest("trajectory: an mboa study needs the trajectory of every episode")
             if trajectory is not None:
+                model = state.spec.model
                 try:
                     check_trajectory_fits(state.spec, trajectory)
+                    check_return_matches(
+                        value, arrays[2], horizon_reward=0.0 if model is None else model.horizon_reward
+                    )
                 except ValueError as error:
                     raise InvalidRequest(str(error)) from None
             late = trial.state == "failed"

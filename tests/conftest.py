@@ -38,6 +38,15 @@ def episode(spec, theta, seed: int = 0):
     )
 
 
+def altered(ret: float, trajectory, by: float = 1.0):
+    """Another valid tell of the same episode: its last reward and so its return ``by`` higher (a tell's
+    return must be the sum of its rewards)."""
+    states, actions, rewards = trajectory.arrays()
+    rewards = rewards.copy()
+    rewards[-1] += by
+    return ret + by, type(trajectory).from_arrays(states, actions, rewards, trajectory.terminated)
+
+
 def secret_of(trial) -> str | None:
     """The secret of a trial from the service (a ``TrialRecord``, as ``Studies`` returns it, or a ``Trial``
     reply to an ask), which its tell, heartbeat and fail need."""

@@ -12,7 +12,7 @@ import pytest
 
 from mboa.client.http import Client, ServiceError, StudyFinishedError
 from mboa.sims.cartpole import preset
-from tests.conftest import episode, small_spec, trajectory_rows
+from tests.conftest import altered, episode, small_spec, trajectory_rows
 
 
 def test_a_whole_study_goes_create_ask_tell_best(server):
@@ -65,7 +65,7 @@ def test_a_different_retell_of_a_completed_trial_is_409_and_changes_nothing(serv
         ret, trajectory = episode(spec, trial.theta)
         study.tell(trial, ret, trajectory)
         with pytest.raises(ServiceError) as error:
-            study.tell(trial, ret + 1.0, trajectory)
+            study.tell(trial, *altered(ret, trajectory))
         assert error.value.status == 409
         assert study.trials()[0].return_ == pytest.approx(ret)
     assert trajectory_rows(server.db_path, "pole") == 1

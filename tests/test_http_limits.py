@@ -230,7 +230,7 @@ def long_tell(steps: int, width: int, secret: str) -> bytes:
     actions = "[" + ",".join(["[0.25]"] * steps) + "]"
     rewards = "[" + ",".join(["1.0"] * steps) + "]"
     return (
-        f'{{"return": 1.0, "secret": "{secret}", "trajectory": {{"states": {states}, "actions": {actions}, '
+        f'{{"return": {float(steps)}, "secret": "{secret}", "trajectory": {{"states": {states}, "actions": {actions}, '
         f'"rewards": {rewards}, "terminated": false}}}}'
     ).encode()
 
@@ -290,7 +290,7 @@ def test_healthz_answers_while_a_long_trajectory_is_written_as_json(server):
     path = f"/v1/studies/big/trials/{trial['id']}"
     told = httpx.post(
         f"{server.url}{path}/tell",
-        content=encode_tell(5.0, trajectory, trial["secret"]),
+        content=encode_tell(float(steps), trajectory, trial["secret"]),
         headers=BINARY,
         timeout=120,
     )
@@ -337,9 +337,9 @@ def test_a_long_episode_within_the_studys_bound_is_told(server, encoding):
     states = np.round(rng.normal(size=(steps + 1, 32)), 3)
     trajectory = Trajectory.from_arrays(states, np.zeros((steps, 1)), np.ones(steps), False)
     if encoding == "json":
-        content, headers = json.dumps(tell_body(5.0, trajectory, trial["secret"])).encode(), JSON
+        content, headers = json.dumps(tell_body(float(steps), trajectory, trial["secret"])).encode(), JSON
     else:
-        content, headers = encode_tell(5.0, trajectory, trial["secret"]), BINARY
+        content, headers = encode_tell(float(steps), trajectory, trial["secret"]), BINARY
     reply = httpx.post(
         f"{server.url}/v1/studies/big/trials/{trial['id']}/tell",
         content=content,

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 
+import Box2D  # noqa: F401  (the examples extra, in the test extra: if missing, this fails loudly)
 import gymnasium
 import numpy as np
 import pytest
@@ -17,8 +18,6 @@ from mboa.client.schema import StudySpec
 from mboa.client.worker import run_episode
 from mboa.service.optimizer import Optimizer
 from tests.conftest import ROOT
-
-pytest.importorskip("Box2D", reason="LunarLanderContinuous-v3 needs the examples extra (box2d, pygame)")
 
 ENV_ID = "LunarLanderContinuous-v3"
 FILE = "lunarlander-continuous-v3.json"
