@@ -206,11 +206,19 @@ class ZenohTransport:
                 self._server_present.clear()
 
     def declare_worker(self, study: str, worker_id: str) -> None:
-        """Hold the liveliness token of ``worker_id`` on ``study`` until this transport is closed."""
+        """Hold the liveliness token of ``worker_id`` on ``study`` until this transport is closed, or the study
+        answers an ask of it with ``study_finished``."""
         key = worker_token_key(study, worker_id)
         with self._lock:
             if key not in self._tokens:
                 self._tokens[key] = self._session.liveliness().declare_token(key)
+
+    def release_worker(self, study: str, worker_id: str) -> None:
+        """Undeclare the liveliness token of ``worker_id`` on ``study`` (its study is finished)."""
+        with self._lock:
+            token = self._tokens.pop(worker_token_key(study, worker_id), None)
+        if token is not None:
+            token.undeclare()
 
     def close(self) -> None:
         with self._lock:
@@ -299,6 +307,10 @@ class ZenohTransport:
             error = reply.err.payload.to_bytes()
             decoded = decode_error(error)
             if decoded is not None:
+                if decoded[1] == "study_finished" and isinstance(body, AskRequest | AddTrialRequest):
+                    # Nothing of this worker can run in the study again: its token would only be kept alive
+                    # by this client and by every router, for as long as the client lives.
+                    self.release_worker(name, body.worker_id)
                 _raise_error_reply(error, decoded)
             text = error.decode(errors="replace")
             if text == "Timeout" or timed_out:

@@ -102,3 +102,35 @@ def test_a_lost_worker_s_theta_goes_to_another_worker_within_two_seconds(zenoh_s
     assert [t.id for t in trials if t.requeued_from == held.id] == [reasked.id]
     assert trials[reasked.id].state == "complete"
     assert not [t for t in trials if t.state == "running"]
+
+
+def test_a_worker_s_token_is_undeclared_once_its_study_answers_study_finished(zenoh_server):
+    """A long-lived Zenoh client moving from study to study (as a fleet does when each study finishes) does
+    not keep every finished study's liveliness token alive in itself and in the routers."""
+    import zenoh
+
+    from mboa.client import StudyFinishedError, ZenohClient
+    from mboa.client.wire import worker_token_key
+    from tests.conftest import episode
+
+    spec = preset(name="short", algorithm="boa", model=None, max_trials=1)
+    with ZenohClient(zenoh_server.zenoh_endpoint) as client:
+        study = client.create_study(spec)
+        trial = study.ask(worker_id="fleet-1")
+        with zenoh.open(
+            zenoh.Config.from_json5(json.dumps({"connect": {"endpoints": [zenoh_server.zenoh_endpoint]}}))
+        ) as observer:
+
+            def tokens() -> list[str]:
+                return [
+                    str(r.ok.key_expr) for r in observer.liveliness().get("mboa/workers/short/**", timeout=2)
+                ]
+
+            assert tokens() == [worker_token_key("short", "fleet-1")]  # held while its trial runs
+            study.tell(trial, *episode(spec, trial.theta))
+            with pytest.raises(StudyFinishedError):
+                study.ask(worker_id="fleet-1")
+            deadline = time.monotonic() + 5
+            while tokens() and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert tokens() == []
