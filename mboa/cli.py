@@ -296,28 +296,12 @@ def serve(args: argparse.Namespace) -> int:
     # ~90 000 objects of the imported libraries and held the GIL for 40-50 ms (measured), the /healthz p99.
     gc.collect()
     gc.freeze()
-    _limit_malloc_arenas()
     try:
         Server(config).run()
     finally:
         if bridge is not None:
             bridge.close()
     return 0
-
-
-def _limit_malloc_arenas(arenas: int = 2) -> None:
-    """glibc gives each thread that allocates a malloc arena of its own (up to 8 per core), and memory freed
-    in one is not reused by the others: with the server's dozens of threads its RSS crept up (the soak with
-    finishing studies: +2.4 MB/min; with two arenas +0.9 MB/min, measured). What MALLOC_ARENA_MAX=2 does,
-    for the arenas made from now on; elsewhere than glibc, nothing."""
-    if not sys.platform.startswith("linux") or "MALLOC_ARENA_MAX" in os.environ:
-        return
-    try:
-        import ctypes
-
-        ctypes.CDLL("libc.so.6").mallopt(-8, arenas)  # M_ARENA_MAX
-    except (OSError, AttributeError):
-        pass
 
 
 def _token_arguments(parser: argparse.ArgumentParser) -> None:
