@@ -2,8 +2,8 @@
 whether it stays up.
 
 Every case starts its own ``mboa serve`` (HTTP and Zenoh on free loopback ports, SQLite in a temporary
-directory), samples the server's RSS, and the PSS of it with its child processes (the JSON parsers), every
-10 ms (psutil) while the case runs, and afterwards checks that
+directory), samples the server's RSS, and the PSS of it with its child processes (the JSON parsers and
+compute processes), every 10 ms (psutil) while the case runs, and afterwards checks that
 the process is alive and answers ``/healthz``. The cases, as a hostile client would send them:
 
 - ``json-60mb``: a 60 MB JSON tell (under the 64 MiB request limit) to a cart-pole BOA study;
@@ -69,7 +69,7 @@ class Server:
     process: subprocess.Popen
     log_path: Path
     rss: list[int] = field(default_factory=list)  # the server process's
-    pss: list[int] = field(default_factory=list)  # the server's with its child processes (JSON parsers)
+    pss: list[int] = field(default_factory=list)  # the server's with its child processes (parsers, compute)
 
     @property
     def http(self) -> httpx.Client:
@@ -825,7 +825,8 @@ def main(argv: list[str] | None = None) -> int:
             f"Command: `{command_line(MODULE, argv)}`",
             "",
             "Each case on a freshly started server (HTTP and Zenoh on loopback, SQLite); its RSS, and the PSS "
-            "of it with its child processes (JSON parsers; PSS counts a page they share once), sampled every 10 ms "
+            "of it with its child processes (JSON parsers and compute processes; PSS counts a page they share once), "
+            "sampled every 10 ms "
             "while the case ran; afterwards, whether the process was alive and answered /healthz.",
             "",
             table(rows),

@@ -504,7 +504,12 @@ def report(args, result, argv) -> str:
     lines = [
         "## Soak"
         + (f", the load generators at nice {args.workers_nice}" if args.workers_nice else "")
-        + ("" if args.mboa_workers else ", without the MBOA study"),
+        + ("" if args.mboa_workers else ", without the MBOA study")
+        + (
+            f", studies of {args.cheap_trials} trials finishing throughout"
+            if args.cheap_trials != 1000
+            else ""
+        ),
         "",
         f"Command: `{command_line(MODULE, argv)}`",
         "",
