@@ -195,14 +195,14 @@ def main(args: argparse.Namespace) -> int:
                     "return": ret,
                     "length": len(trajectory.rewards),
                 }
-                print(json.dumps(line), flush=True)
+                _print_line(line)
 
         def replayed(trial, tell):
             if not args.quiet:
                 line = {"worker": worker_id, "trial": trial.id, "return": tell.ret, "replayed": True}
                 if tell.trajectory is not None:
                     line["length"] = len(tell.trajectory.rewards)
-                print(json.dumps(line), flush=True)
+                _print_line(line)
 
         try:
             run_worker(
@@ -222,6 +222,14 @@ def main(args: argparse.Namespace) -> int:
         except KeyboardInterrupt:
             return 130
     return 0
+
+
+def _print_line(line: dict) -> None:
+    """One JSON line in one write: ``--processes`` children share the parent's stdout, and ``print``
+    writes the text and its newline separately, so two children's lines could interleave. A pipe
+    keeps a single write of at most PIPE_BUF (4096) bytes whole."""
+    sys.stdout.write(json.dumps(line) + "\n")
+    sys.stdout.flush()
 
 
 def _child_command(args: argparse.Namespace, worker_id: str, k: int) -> list[str]:
