@@ -5,13 +5,15 @@ of the service's tests over HTTP and over Zenoh: a quick cart-pole spec, an epis
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import socket
 import sqlite3
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,12 +21,33 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+from threadpoolctl import threadpool_limits
 
 from mboa.client.policies import Policy
 from mboa.client.worker import run_episode
 from mboa.sims.cartpole import CartPoleEnv, preset
 
 ROOT = Path(__file__).resolve().parents[1]
+
+# One BLAS thread, as ``mboa serve`` and the benchmarks pin it: on this 2-core machine two BLAS threads made
+# the optimizer's small linear algebra several times slower (the cart-pole study test took 4x as long). The
+# variables reach every process the tests start; this process's numpy was imported by a plugin before this
+# file, so its pools are limited through threadpoolctl (``make test`` sets the variables before pytest).
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+for _variable in BLAS_THREAD_VARIABLES:
+    os.environ.setdefault(_variable, "1")
+threadpool_limits(1)
+
+
+def run_studies(runs: Sequence[tuple]) -> list:
+    """``mboa.bench.demo.run_in_process(*args)`` for every ``args`` of ``runs``, two at a time in spawned
+    processes: the suite runs one test at a time, so the second core is otherwise idle. In the order of
+    ``runs``; each run is the same as in this process."""
+    from mboa.bench.demo import run_in_process
+
+    with ProcessPoolExecutor(max_workers=2, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = [pool.submit(run_in_process, *args) for args in runs]
+        return [future.result() for future in futures]
 
 
 def small_spec(name: str = "pole", **overrides):

@@ -7,15 +7,17 @@ from __future__ import annotations
 
 import numpy as np
 
-from mboa.bench.demo import run_in_process
+from tests.conftest import run_studies
 
 SEEDS = range(5)
 EPISODES = 10
 
 
 def test_mboa_balances_the_pole_within_ten_episodes_and_boa_does_worse():
-    mboa = {seed: run_in_process("cartpole", EPISODES, seed, "mboa") for seed in SEEDS}
-    boa = {seed: run_in_process("cartpole", EPISODES, seed, "boa") for seed in SEEDS}
+    runs = [("cartpole", EPISODES, seed, algorithm) for algorithm in ("mboa", "boa") for seed in SEEDS]
+    records = dict(zip([(run[3], run[2]) for run in runs], run_studies(runs), strict=True))
+    mboa = {seed: records["mboa", seed] for seed in SEEDS}
+    boa = {seed: records["boa", seed] for seed in SEEDS}
     balanced = [seed for seed, record in mboa.items() if max(record.lengths) >= 1000]
     lengths = {seed: record.lengths for seed, record in mboa.items()}
     assert len(balanced) >= 4, f"MBOA lasted 1000 steps in only {len(balanced)} of 5 seeds: {lengths}"

@@ -31,6 +31,7 @@ from mboa.sims.mountain_car import (
     preset,
     reached_goal,
 )
+from tests.conftest import run_studies
 
 # A policy found by hand (random search, then rounded) inside [-1, 1]^8, in the preset's features
 # (1, x, v, x v, x^2, v^2, |x|, |v|) of the scaled state: push with the velocity, more firmly on the left.
@@ -335,8 +336,10 @@ def test_mboa_reaches_the_apex_within_ten_episodes_where_boa_mostly_does_not():
     # The paper (4.4, Fig. 3): the model-free methods stay at the bottom of the graph (sparse reward);
     # MBOA, whose model rollouts see the apex, finds a swing-up policy within a few episodes.
     seeds = range(3)
-    mboa = {seed: run_in_process("mountain_car", 10, seed, "mboa") for seed in seeds}
-    boa = {seed: run_in_process("mountain_car", 10, seed, "boa") for seed in seeds}
+    runs = [("mountain_car", 10, seed, algorithm) for algorithm in ("mboa", "boa") for seed in seeds]
+    records = dict(zip([(run[3], run[2]) for run in runs], run_studies(runs), strict=True))
+    mboa = {seed: records["mboa", seed] for seed in seeds}
+    boa = {seed: records["boa", seed] for seed in seeds}
     mboa_best = {seed: record.best for seed, record in mboa.items()}
     boa_best = {seed: record.best for seed, record in boa.items()}
     assert all(best > -HORIZON for best in mboa_best.values()), f"MBOA best returns: {mboa_best}"
