@@ -8,6 +8,7 @@ import warnings
 import numpy as np
 import pytest
 from scipy.linalg import cho_factor
+from scipy.optimize import minimize
 from scipy.stats import multivariate_normal
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.gaussian_process import GaussianProcessRegressor
@@ -21,9 +22,12 @@ from mboa.service.optimizer.gp import (
     GPFit,
     GPPosterior,
     Hyperparameters,
+    _default_theta,
     _hp_to_theta,
+    _log_bounds,
     _negative_lml_and_grad,
-    _pairwise_sq_diffs,
+    _objective,
+    _PairTerms,
     fit_gp,
     fixed_gp_fit,
     log_marginal_likelihood,
@@ -186,18 +190,138 @@ def test_analytic_gradient_matches_finite_differences(kernel: str, mean_case: st
         y = y + 0.4 * m
     hp = HP_SE if kernel == "se" else HP_ARD
     theta = _hp_to_theta(hp)
-    D2 = _pairwise_sq_diffs(X, kernel)
-    value, grad = _negative_lml_and_grad(theta, D2, y, m)
+    terms = _PairTerms(X, kernel)
+    value, grad = _negative_lml_and_grad(theta, terms, y, m)
     assert value == pytest.approx(
         -log_marginal_likelihood(
             X, y, m, hp, 0.0 if m is None else profiled_beta(cho_factor(_ky(X, hp)), y, m)[0]
         ),
         rel=1e-10,
     ), "objective is not -eq. 15 at the profiled beta"
-    fd = _fd_grad(theta, D2, y, m)
+    fd = _fd_grad(theta, terms, y, m)
     np.testing.assert_allclose(
         grad, fd, rtol=1e-5, atol=1e-6, err_msg=f"gradient wrong ({kernel}, {mean_case})"
     )
+
+
+def _reference_objective(
+    theta: np.ndarray, X: np.ndarray, y: np.ndarray, m: np.ndarray | None
+) -> tuple[float, np.ndarray, float]:
+    """The straightforward formulas, with an explicit inverse: -eq. 15 at beta of eq. 16 (clipped), and its
+    gradient 1/2 tr((alpha alpha^T - Ky^-1) dKy/dtheta_j) with every dKy/dtheta_j formed as a matrix."""
+    n, d = X.shape
+    sf2, lengths, sn2 = np.exp(theta[0]), np.exp(theta[1:-1]), np.exp(theta[-1])
+    diff2 = (X[:, None, :] - X[None, :, :]) ** 2  # (n, n, d)
+    if lengths.size == 1:
+        diff2 = diff2.sum(axis=-1, keepdims=True)
+    Kf = sf2 * np.exp(-0.5 * np.sum(diff2 / lengths**2, axis=-1))  # eq. 17 times sf2
+    Ky = Kf + sn2 * np.eye(n)
+    Kinv = np.linalg.inv(Ky)
+    beta = 0.0 if m is None else float(np.clip((y @ Kinv @ m) / (m @ Kinv @ m), 0.0, 1.0))  # eq. 16
+    r = y if m is None else y - beta * m
+    alpha = Kinv @ r
+    lml = -0.5 * r @ alpha - 0.5 * np.linalg.slogdet(Ky)[1] - 0.5 * n * np.log(2 * np.pi)  # eq. 15
+    dK = [Kf] + [Kf * diff2[:, :, k] / lengths[k] ** 2 for k in range(lengths.size)] + [sn2 * np.eye(n)]
+    W = np.outer(alpha, alpha) - Kinv
+    grad = np.array([0.5 * np.trace(W @ dKj) for dKj in dK])
+    return -lml, -grad, beta
+
+
+def _problems() -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray | None]]:
+    """Test problems: BOA (no prior mean) and MBOA (interior and clipped beta), d = 2 and 4."""
+    out = []
+    for d, seed in ((2, 30), (4, 31)):
+        X, y = _data(45, d, seed)
+        m = _model_mean(X)
+        out += [(f"d{d}-boa", X, y, None), (f"d{d}-mboa", X, y + 0.6 * m, m), (f"d{d}-clipped", X, y, -m)]
+    return out
+
+
+@pytest.mark.parametrize("kernel", ["se", "se_ard"])
+@pytest.mark.parametrize("n", [1, 7, 60])
+@pytest.mark.parametrize("mean_case", ["boa", "interior_beta", "clipped_beta"])
+def test_objective_equals_the_explicit_inverse_formulas(kernel: str, n: int, mean_case: str) -> None:
+    X, y = _data(n, 3, seed=21)
+    m = {"boa": None, "interior_beta": _model_mean(X), "clipped_beta": -_model_mean(X)}[mean_case]
+    if mean_case == "interior_beta":
+        y = y + 0.5 * m
+    terms = _PairTerms(X, kernel)
+    rng = np.random.default_rng(22)
+    bounds = _log_bounds(1 if kernel == "se" else 3)
+    for theta in [_hp_to_theta(HP_SE if kernel == "se" else HP_ARD)] + list(
+        rng.uniform(np.maximum(bounds[:, 0], -4), np.minimum(bounds[:, 1], 2), size=(4, bounds.shape[0]))
+    ):
+        value, grad, beta, _ = _objective(theta, terms, y, m)
+        ref_value, ref_grad, ref_beta = _reference_objective(theta, X, y, m)
+        assert value == pytest.approx(ref_value, rel=1e-9), f"-eq. 15 {value} != reference {ref_value}"
+        np.testing.assert_allclose(grad, ref_grad, rtol=1e-9, atol=1e-9 * np.max(np.abs(ref_grad)))
+        assert beta == pytest.approx(ref_beta, rel=1e-9, abs=1e-12), "beta differs from eq. 16"
+
+
+def test_objective_reuses_its_buffers_without_carrying_state() -> None:
+    X, y = _data(30, 3, seed=23)
+    m = _model_mean(X)
+    terms = _PairTerms(X, "se_ard")
+    a, b = _hp_to_theta(HP_ARD), _hp_to_theta(HP_ARD) + 0.3
+    first = _objective(a, terms, y, m)
+    _objective(b, terms, y, m)
+    again = _objective(a, terms, y, m)
+    assert first[0] == again[0] and np.array_equal(first[1], again[1]), (
+        "an evaluation depends on the previous"
+    )
+
+
+def test_objective_falls_back_to_jitter_like_the_posterior() -> None:
+    X, y = _data(8, 2, seed=24)
+    X, y = np.vstack([X, X]), np.concatenate([y, y])  # duplicates with ~zero noise: Ky is singular
+    theta = np.array([0.0, np.log(0.5), -700.0])
+    value, grad, _, _ = _objective(theta, _PairTerms(X, "se"), y, None)
+    hp = Hyperparameters(1.0, np.array([0.5]), float(np.exp(-700.0)))
+    assert np.all(np.isfinite(grad)), "gradient not finite on the jitter path"
+    assert value == pytest.approx(-log_marginal_likelihood(X, y, None, hp, 0.0), rel=1e-9), (
+        "jittered objective differs from eq. 15 with the same jitter"
+    )
+
+
+@pytest.mark.parametrize("kernel", ["se", "se_ard"])
+@pytest.mark.parametrize("problem", _problems(), ids=lambda p: p[0])
+def test_fit_gp_is_at_least_as_good_as_a_reference_fit(kernel: str, problem) -> None:
+    """fit_gp against L-BFGS-B on the explicit-inverse formulas from the same starting points."""
+    _, X, y, m = problem
+    fit = fit_gp(X, y, m, kernel=kernel, restarts=3, rng=5)
+    n_length = 1 if kernel == "se" else X.shape[1]
+    bounds = _log_bounds(n_length)
+    starts = [np.clip(_default_theta(X, y, m, n_length), bounds[:, 0], bounds[:, 1])]
+    starts += list(np.random.default_rng(5).uniform(bounds[:, 0], bounds[:, 1], size=(2, bounds.shape[0])))
+    best = min(
+        (
+            minimize(
+                lambda t: _reference_objective(t, X, y, m)[:2],
+                t0,
+                jac=True,
+                method="L-BFGS-B",
+                bounds=bounds,
+                options={"maxiter": 500, "ftol": 1e-12, "gtol": 1e-7},
+            )
+            for t0 in starts
+        ),
+        key=lambda res: res.fun,
+    )
+    assert fit.log_marginal_likelihood >= -best.fun - 1e-8 * abs(best.fun), (
+        f"fit_gp LML {fit.log_marginal_likelihood} worse than the reference fit's {-best.fun}"
+    )
+    assert fit.log_marginal_likelihood == pytest.approx(
+        log_marginal_likelihood(X, y, m, fit.hyperparameters, fit.beta), rel=1e-12
+    ), "GPFit.log_marginal_likelihood is not eq. 15 at the fitted hyperparameters and beta"
+
+
+def test_fit_gp_is_a_function_of_its_inputs() -> None:
+    X, y = _data(40, 3, seed=25)
+    m = _model_mean(X)
+    for kernel in ("se", "se_ard"):
+        a = fit_gp(X, y, m, kernel=kernel, restarts=3, rng=np.random.default_rng(7))
+        b = fit_gp(X.copy(), y.copy(), m.copy(), kernel=kernel, restarts=3, rng=np.random.default_rng(7))
+        assert a == b, f"two fits of the same inputs differ ({kernel})"
 
 
 # --- beta (eq. 16) -----------------------------------------------------------------------------------------

@@ -10,7 +10,9 @@ What this module holds:
   paper's ``K^-1`` in the quadratic form is read as ``(K + noise I)^-1`` to match its determinant term;
 - the closed-form beta of eq. 16 (the weight of the model-based mean of eq. 14), clipped to [0, 1];
 - maximum-marginal-likelihood fitting of the hyperparameters (with beta profiled out for MBOA) using
-  L-BFGS-B and analytic gradients;
+  L-BFGS-B and analytic gradients, each evaluation from one Cholesky factor of ``K + noise I``: eq. 15 by
+  triangular solves, and the ``(K + noise I)^-1`` its gradient needs by LAPACK ``dpotri`` from the same
+  factor (no solve against the identity);
 - the GP posterior: mean eq. 12 with beta (section 3.3; eq. 8 when there is no prior mean) and
   variance eq. 13 (= eq. 9).
 
@@ -25,7 +27,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import LinAlgError, cho_solve, cholesky, solve_triangular
+from scipy.linalg import LinAlgError, cho_solve, cholesky, lapack, solve_triangular
 from scipy.optimize import minimize
 from scipy.spatial.distance import cdist
 
@@ -329,21 +331,88 @@ def _hp_to_theta(hp: Hyperparameters) -> np.ndarray:
     )
 
 
-def _objective(
-    theta: np.ndarray, D2: np.ndarray, y: np.ndarray, prior_mean: np.ndarray | None
-) -> tuple[float, np.ndarray, float, bool]:
-    """Negative profiled log marginal likelihood, its gradient in theta, and the profiled beta.
+class _PairTerms:
+    """What every likelihood evaluation of one fit shares, computed once per :func:`fit_gp` call.
 
-    ``D2`` is :func:`_pairwise_sq_diffs` of the inputs, with as many trailing entries as length scales.
+    ``D2`` holds the squared input differences, ``|x_i - x_j|^2`` of shape (n, n) for ``"se"`` and the
+    per-dimension ``(x_ik - x_jk)^2`` flattened to shape (n * n, d) for ``"se_ard"``, so that the exponent of
+    eq. 17 is one scaling (``"se"``) or one matrix-vector product (``"se_ard"``), never an (n, n, d) einsum.
+    ``weights`` is 1 on the diagonal, 2 above it and 0 below: for symmetric ``S`` and ``B``, ``sum(S * B) =
+    sum(U * weights * B)`` whenever ``U`` agrees with ``S`` on and above the diagonal, which is all LAPACK's
+    ``dpotri`` returns of ``Ky^-1``; ``weighted_D2`` is ``weights * D2``. ``Kf`` and ``Ky`` are buffers
+    reused by every evaluation.
+    """
+
+    def __init__(self, X: np.ndarray, kernel: str) -> None:
+        D2 = _pairwise_sq_diffs(X, kernel)
+        n, p = D2.shape[0], D2.shape[2]
+        self.n, self.n_length = n, p
+        self.D2 = D2[:, :, 0] if p == 1 else D2.reshape(n * n, p)
+        self.weights = np.triu(np.full((n, n), 2.0), 1)
+        self.weights[np.diag_indices(n)] = 1.0
+        if p == 1:
+            self.weighted_D2 = self.weights * self.D2
+        else:
+            self.weighted_D2 = (self.weights[:, :, None] * D2).reshape(n * n, p)
+        self.Kf = np.empty((n, n))
+        self.Ky = np.empty((n, n))
+
+    def signal_kernel(self, sf2: float, inv_l2: np.ndarray) -> np.ndarray:
+        """``Kf = sf2 * exp(-0.5 * sum_k rho_k D2_k)`` (eq. 17 times sf2, ``rho_k = 1 / l_k^2``), in ``self.Kf``."""
+        Kf = self.Kf
+        if self.n_length == 1:
+            np.multiply(self.D2, -0.5 * inv_l2[0], out=Kf)
+        else:
+            np.matmul(self.D2, -0.5 * inv_l2, out=Kf.reshape(-1))
+        np.exp(Kf, out=Kf)
+        Kf *= sf2
+        return Kf
+
+    def symmetric_sums(self, U: np.ndarray) -> tuple[float, np.ndarray]:
+        """``sum_ij S_ij`` and ``sum_ij S_ij D2_ijk`` for every length scale k, for the symmetric ``S`` that
+        ``U`` holds on and above its diagonal (below it is ignored)."""
+        total = float(np.vdot(U, self.weights))
+        if self.n_length == 1:
+            return total, np.array([np.vdot(U, self.weighted_D2)])
+        return total, U.reshape(-1) @ self.weighted_D2
+
+
+def _lower_factor_in_place(Ky: np.ndarray, Kf: np.ndarray, sn2: float) -> np.ndarray:
+    """Lower Cholesky factor of the symmetric ``Ky = Kf + sn2 I`` by LAPACK ``dpotrf``, overwriting ``Ky``.
+
+    Returns a Fortran-ordered view of ``Ky``'s memory whose lower triangle is ``L`` (the strict upper triangle
+    keeps ``Ky``'s values). When ``Ky`` is numerically not positive definite, the jitter of
+    :func:`_cholesky_with_jitter` is added exactly as there (``Ky`` is rebuilt from ``Kf`` first).
+    """
+    # Ky is symmetric, so its C-ordered memory read in Fortran order (Ky.T) is Ky itself: no copy.
+    c, info = lapack.dpotrf(Ky.T, lower=1, clean=0, overwrite_a=1)
+    if info == 0:
+        return c
+    if info < 0:
+        raise ValueError(f"dpotrf: illegal argument {-info}")
+    np.copyto(Ky, Kf)
+    Ky[np.diag_indices_from(Ky)] += sn2
+    return np.asfortranarray(_cholesky_with_jitter(Ky))
+
+
+def _objective(
+    theta: np.ndarray, terms: _PairTerms, y: np.ndarray, prior_mean: np.ndarray | None
+) -> tuple[float, np.ndarray, float, bool]:
+    """Negative profiled log marginal likelihood (eq. 15), its gradient in theta, and the profiled beta (eq. 16).
+
+    ``theta = [log sf2, log l_1..l_p, log noise]``; ``terms`` is the :class:`_PairTerms` of the inputs. One
+    Cholesky factorization ``Ky = L L^T`` gives the likelihood; ``Ky^-1``, which the gradient needs, comes
+    from the same factor by ``dpotri`` (a third of the cost of solving ``L L^T Z = I``).
     """
     n = y.shape[0]
     sf2 = np.exp(theta[0])
     inv_l2 = np.exp(-2.0 * theta[1:-1])
     sn2 = np.exp(theta[-1])
-    Kf = sf2 * np.exp(-0.5 * (D2 @ inv_l2))  # eq. 17 times sf2
-    Ky = Kf.copy()
-    Ky[np.diag_indices(n)] += sn2
-    L = _cholesky_with_jitter(Ky)
+    Kf = terms.signal_kernel(sf2, inv_l2)  # eq. 17 times sf2
+    Ky = terms.Ky
+    np.copyto(Ky, Kf)
+    Ky.reshape(-1)[:: n + 1] += sn2  # Ky = K + noise I
+    L = _lower_factor_in_place(Ky, Kf, sn2)
     factor = (L, True)
     if prior_mean is None:
         beta, clipped = 0.0, False
@@ -351,26 +420,33 @@ def _objective(
     else:
         beta, clipped = profiled_beta(factor, y, prior_mean)  # eq. 16, clipped
         r = y - beta * prior_mean
-    alpha = cho_solve(factor, r, check_finite=False)
+    alpha = cho_solve(factor, r, check_finite=False)  # Ky^-1 (y - beta m)
     lml = -0.5 * r @ alpha - np.sum(np.log(np.diag(L))) - 0.5 * n * _LOG_2PI  # eq. 15
-    # d lml / d theta_j = 1/2 tr((alpha alpha^T - Ky^-1) dKy/dtheta_j) at fixed beta. By the envelope theorem
-    # this is also the gradient of the profiled function max_beta lml: in the interior d lml / d beta = 0,
-    # and where beta is clipped it is locally constant.
-    W = np.outer(alpha, alpha) - cho_solve(factor, np.eye(n), check_finite=False)
-    WK = W * Kf
+    # d lml / d theta_j = 1/2 tr((alpha alpha^T - Ky^-1) dKy/dtheta_j) = 1/2 sum(W * dKy/dtheta_j) at fixed
+    # beta, W = alpha alpha^T - Ky^-1. By the envelope theorem this is also the gradient of the profiled
+    # function max_beta lml: in the interior d lml / d beta = 0, and where beta is clipped it is locally
+    # constant. dpotri overwrites L's triangle with Ky^-1's; seen in C order (.T) it is the upper triangle.
+    Kinv, info = lapack.dpotri(L, lower=1, overwrite_c=1)
+    if info != 0:
+        raise LinAlgError(f"dpotri failed (info {info})")
+    U = Kinv.T  # C-ordered; on and above the diagonal equal to Ky^-1 (below: finite leftovers of Ky)
+    trace_W = alpha @ alpha - np.trace(U)
+    np.subtract(np.outer(alpha, alpha), U, out=U)  # W on and above the diagonal
+    U *= Kf  # W * Kf on and above the diagonal
+    sum_WK, sum_WK_D2 = terms.symmetric_sums(U)
     grad = np.empty_like(theta)
-    grad[0] = 0.5 * np.sum(WK)  # dKy/dlog sf2 = Kf
-    grad[1:-1] = 0.5 * np.einsum("ij,ijk->k", WK, D2) * inv_l2  # dKy/dlog l_k = Kf * D2_k / l_k^2
-    grad[-1] = 0.5 * sn2 * np.trace(W)  # dKy/dlog sn2 = sn2 I
+    grad[0] = 0.5 * sum_WK  # dKy/dlog sf2 = Kf
+    grad[1:-1] = 0.5 * sum_WK_D2 * inv_l2  # dKy/dlog l_k = Kf * D2_k / l_k^2
+    grad[-1] = 0.5 * sn2 * trace_W  # dKy/dlog sn2 = sn2 I
     return -float(lml), -grad, beta, clipped
 
 
 def _negative_lml_and_grad(
-    theta: np.ndarray, D2: np.ndarray, y: np.ndarray, prior_mean: np.ndarray | None
+    theta: np.ndarray, terms: _PairTerms, y: np.ndarray, prior_mean: np.ndarray | None
 ) -> tuple[float, np.ndarray]:
     """Negative (profiled, when ``prior_mean`` is given) eq. 15 and its analytic gradient in
     ``theta = [log sf2, log l_1..l_p, log noise]``; the function L-BFGS-B minimizes in :func:`fit_gp`."""
-    value, grad, _, _ = _objective(np.asarray(theta, dtype=float), D2, y, prior_mean)
+    value, grad, _, _ = _objective(np.asarray(theta, dtype=float), terms, y, prior_mean)
     return value, grad
 
 
@@ -462,7 +538,7 @@ def fit_gp(
     starts = [first]
     starts += list(gen.uniform(bounds[:, 0], bounds[:, 1], size=(restarts - 1, bounds.shape[0])))
 
-    D2 = _pairwise_sq_diffs(X, kernel)
+    terms = _PairTerms(X, kernel)
     best_theta, best_value = None, np.inf
     for theta0 in starts:
         theta0 = np.clip(theta0, bounds[:, 0], bounds[:, 1])
@@ -470,7 +546,7 @@ def fit_gp(
             res = minimize(
                 _negative_lml_and_grad,
                 theta0,
-                args=(D2, y, m),
+                args=(terms, y, m),
                 jac=True,
                 method="L-BFGS-B",
                 bounds=bounds,
@@ -483,7 +559,7 @@ def fit_gp(
     if best_theta is None:
         raise LinAlgError("marginal-likelihood optimization failed from every starting point")
 
-    value, _, beta, clipped = _objective(best_theta, D2, y, m)
+    value, _, beta, clipped = _objective(best_theta, terms, y, m)
     return GPFit(
         hyperparameters=_theta_to_hp(best_theta),
         beta=float(beta),
