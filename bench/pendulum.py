@@ -288,7 +288,9 @@ def main(argv: list[str] | None = None) -> int:
         + ", ".join(f"{v:.2f}" for v in os.getloadavg())
         + ". The spec's choices (policy features and gain from a numpy random search of the policy family on "
         "its own start states; the model's features from Pendulum's equations; 10 rollouts and the best-theta "
-        "rule checked on seeds 100-102) were made apart from the reported seeds (docs/gymnasium.md, Pendulum-v1)."
+        "rule checked on seeds 100-102) were made apart from the reported seeds (docs/gymnasium.md, Pendulum-v1). "
+        "Beta is eq. 16 against each trial's model return from its own episode's first state, the GP fitted at "
+        "that beta around beta * m(D, theta) (docs/design.md, section 5, step 3)."
     )
     if args.write:
         write_result(

@@ -91,6 +91,34 @@ def test_deterministic_linear_system_matches_the_geometric_sum() -> None:
         )
 
 
+def test_rollouts_from_given_starts_match_the_geometric_sum_from_each_start() -> None:
+    # m(D, theta_i | s_0,i): every rollout of theta_i starts at starts[i], whatever the drawn initial states.
+    g, T = 0.8, 12
+    model = _model(["a[0]"], [[1.0]], ["s'[0]"], [1.0])
+    policy = _policy_1d(g)
+    draws = _draws(policy, [[5.0], [-3.0]], n=4, horizon=T, seed=0)
+    thetas = np.array([[-1.0], [-0.25], [0.3]])
+    starts = np.array([[1.5], [-0.7], [0.2]])
+    means = model_mean(thetas, model, policy, NO_TERMINATION, draws, starts=starts)
+    for theta, s0, m in zip(thetas[:, 0], starts[:, 0], means, strict=True):
+        c = 1 + g * theta
+        assert m == pytest.approx(s0 * sum(c**t for t in range(1, T + 1)), rel=1e-10, abs=1e-12)
+    with pytest.raises(ValueError, match="starts must be"):
+        model_mean(thetas, model, policy, NO_TERMINATION, draws, starts=starts[:2])
+
+
+def test_rollouts_from_given_starts_share_the_common_policy_noise() -> None:
+    model = _model(["s[0]", "a[0]"], [[-0.1, 0.5]], ["s[0]^2"], [-1.0])
+    policy = _policy_1d(0.7, noise_std=0.3)
+    draws = _draws(policy, [[2.0], [-1.0], [0.5]], n=6, horizon=25, seed=1)
+    thetas = np.array([[-0.8], [0.1], [0.6]])
+    starts = np.array([[1.5], [-0.7], [0.2]])
+    together = model_mean(thetas, model, policy, NO_TERMINATION, draws, starts=starts)
+    for i in range(len(thetas)):
+        there = CommonRandomNumbers(np.repeat(starts[i : i + 1], 6, axis=0), draws.policy_noise)
+        assert together[i] == model_mean(thetas[i], model, policy, NO_TERMINATION, there)[0]
+
+
 def test_horizon_reward_is_added_once_per_episode_that_reaches_the_horizon() -> None:
     g, s0, T = 0.5, 2.0, 5
     model = _model(["a[0]"], [[1.0]], ["s'[0]"], [1.0])

@@ -5,7 +5,9 @@ Each ask runs the steps of Algorithm 2, each a function of its own module:
 1. ``learn_model`` (models.py): the linear transition and reward models of eq. 18 from every trajectory.
 2. ``model_mean`` (rollouts.py): m(D, theta) of eq. 11 by Monte-Carlo rollouts, with common random numbers.
 3. ``fit_gp`` (gp.py): GP hyperparameters by maximum marginal likelihood (eq. 15) with beta of eq. 16 profiled
-   out and clipped to [0, 1].
+   out and clipped to [0, 1]. Where the episodes start from different states, beta is eq. 16 against each
+   trial's model return from its own first state, and the hyperparameters are fitted at that beta
+   (``Optimizer._fit_gp`` says why).
 4. ``GPPosterior`` (gp.py): the posterior mean beta*m + k K^-1 (y - beta*m) (eq. 12 with beta) and variance (eq. 13).
 5. ``direct_minimize`` (direct.py) of minus (log) expected improvement (eq. 5-6, acquisition.py) over [-1, 1]^d,
    each DIRECT iteration's new points evaluated as one batch of model rollouts. The search is made in two
@@ -236,6 +238,9 @@ class DataVersion:
     posterior: GPPosterior
     timings: dict[str, float]
     partition: tuple[np.ndarray, np.ndarray] | None = None  # the base search's rectangles, once made
+    # Each completed trial's model return from its own episode's first state, / scale (beta is fitted
+    # against it; Optimizer._fit_gp). None for BOA.
+    m_own_start: np.ndarray | None = None
 
     def copy(self) -> DataVersion:
         """The same data version with an independent memo (the rest is never modified)."""
@@ -493,19 +498,31 @@ class Optimizer:
         X = np.array([o.theta for o in self._observations])
         y = np.array([o.value for o in self._observations])
         scale = float(np.sqrt(np.mean(y**2))) or 1.0
-        memo = self._model_mean_memo(rng, scale, timings)
-        m_observed = None
-        if memo is not None:
+        models = self._model_means(rng, scale, timings)
+        memo, m_observed, m_own_start = None, None, None
+        if models is not None:
+            memo, from_own_starts = models
             self.checkpoint()
+            started = time.perf_counter()
             m_observed, _ = memo(X)
-            timings["model_rollouts"] = memo.seconds
+            m_own_start = from_own_starts(X)
+            timings["model_rollouts"] = time.perf_counter() - started
         self.checkpoint()
         started = time.perf_counter()
-        fit = self._fit_gp(X, y / scale, m_observed, scale, rng)
+        fit = self._fit_gp(X, y / scale, m_observed, m_own_start, scale, rng)
         posterior = GPPosterior(X, y / scale, m_observed, fit.hyperparameters, fit.beta)
         timings["gp_fit"] = time.perf_counter() - started
         self._data = DataVersion(
-            self.n_complete, X, y / scale, scale, memo, m_observed, fit, posterior, timings
+            self.n_complete,
+            X,
+            y / scale,
+            scale,
+            memo,
+            m_observed,
+            fit,
+            posterior,
+            timings,
+            m_own_start=m_own_start,
         )
         return self._data
 
@@ -629,11 +646,13 @@ class Optimizer:
             return budget, 0
         return budget - refine, refine
 
-    def _model_mean_memo(
+    def _model_means(
         self, rng: np.random.Generator, scale: float, timings: dict[str, float]
-    ) -> ModelMeanMemo | None:
-        """Steps 1-2: learn the models (eq. 18) and return the memo of theta -> m(D, theta) / scale (eq. 11),
-        or None for BOA."""
+    ) -> tuple[ModelMeanMemo, Callable[[np.ndarray], np.ndarray]] | None:
+        """Steps 1-2: learn the models (eq. 18); return the memo of theta -> m(D, theta) / scale (eq. 11) and
+        the function X -> m(D, theta_i | s_0,i) / scale: each completed trial's model return from its own
+        episode's first state (with the same common policy noise), which beta is fitted against
+        (:meth:`_fit_gp`). None for BOA."""
         if not self.model_based:
             return None
         episodes = [o.episode for o in self._observations if o.episode is not None and len(o.episode.rewards)]
@@ -656,24 +675,62 @@ class Optimizer:
         )
         timings["model_fit"] = time.perf_counter() - started
 
-        def prior_mean(thetas: np.ndarray) -> np.ndarray:
-            m = model_mean(thetas, model, self.policy, self._termination, draws, model_spec.horizon_reward)
+        def prior_mean(thetas: np.ndarray, starts: np.ndarray | None = None) -> np.ndarray:
+            m = model_mean(
+                thetas, model, self.policy, self._termination, draws, model_spec.horizon_reward, starts
+            )
             return np.clip(m / scale, -MODEL_MEAN_CLIP, MODEL_MEAN_CLIP)
 
-        return ModelMeanMemo(prior_mean, self.d)
+        def from_own_starts(X: np.ndarray) -> np.ndarray:
+            return prior_mean(X, initial_states)
+
+        return ModelMeanMemo(prior_mean, self.d), from_own_starts
 
     def _fit_gp(
-        self, X: np.ndarray, y: np.ndarray, m: np.ndarray | None, scale: float, rng: np.random.Generator
+        self,
+        X: np.ndarray,
+        y: np.ndarray,
+        m: np.ndarray | None,
+        m_own_start: np.ndarray | None,
+        scale: float,
+        rng: np.random.Generator,
     ) -> GPFit:
+        """Step 3: the GP of eq. 15 with the prior mean beta * m, beta of eq. 16.
+
+        ``m`` is m(D, theta_i) of eq. 11 at the completed thetas (the average over the observed first states,
+        as the prior mean anywhere else), ``m_own_start`` each trial's model return from its own episode's
+        first state. Where they are equal (every episode starts from the same state) this is the paper's fit:
+        the hyperparameters maximize eq. 15 with beta profiled out by eq. 16.
+
+        Where they differ, beta is eq. 16 (profiled, clipped to [0, 1]) against ``m_own_start``, and then
+        the hyperparameters maximize eq. 15 at that beta for the residuals y - beta * m. Why (a departure
+        from the paper): beta measures whether the model predicts the returns, and a return y_i is the
+        outcome of one episode from one first state. Against the average m(D, theta_i), the residual also
+        holds the spread of the returns over first states, which on a task that starts anywhere
+        (Pendulum-v1) is most of it: with three or four episodes eq. 16 then fell to 0.34-0.41 for a model
+        whose one-step error was 1e-9. The GP itself is still fitted to y - beta * m, as eq. 12 uses it,
+        so its noise variance keeps that spread (fitting it to y - beta * m_own_start instead, the GP
+        believed m alone and the policies it chose were worse; docs/gymnasium.md, Pendulum-v1).
+        """
         gp = self.spec.gp
         if gp.fit == "fixed":
             lengths = np.atleast_1d(np.asarray(gp.length_scale, dtype=float))
             if gp.kernel == "se_ard" and len(lengths) == 1:
                 lengths = np.repeat(lengths, self.d)
             hp = Hyperparameters(gp.signal_variance / scale**2, lengths, gp.noise_variance / scale**2)
-            return fixed_gp_fit(X, y, m, hp)
-        # No warm start from an earlier data version: the fit is a function of this data version alone.
-        return fit_gp(X, y, m, kernel=gp.kernel, restarts=gp.restarts, rng=rng)
+
+            def fit(prior_mean: np.ndarray | None, residual: np.ndarray) -> GPFit:
+                return fixed_gp_fit(X, residual, prior_mean, hp)
+        else:
+            # No warm start from an earlier data version: the fit is a function of this data version alone.
+            def fit(prior_mean: np.ndarray | None, residual: np.ndarray) -> GPFit:
+                return fit_gp(X, residual, prior_mean, kernel=gp.kernel, restarts=gp.restarts, rng=rng)
+
+        if m is None or m_own_start is None or np.array_equal(m, m_own_start):
+            return fit(m, y)
+        beta_fit = fit(m_own_start, y)  # eq. 16 against each episode's own first state
+        around = fit(None, y - beta_fit.beta * m)  # eq. 15 at that beta
+        return replace(around, beta=beta_fit.beta, beta_clipped=beta_fit.beta_clipped)
 
     def _best_not_running(
         self, points: np.ndarray, values: np.ndarray, running: np.ndarray, rng: np.random.Generator

@@ -152,25 +152,34 @@ def model_mean(
     termination: Termination,
     draws: CommonRandomNumbers,
     horizon_reward: float = 0.0,
+    starts: np.ndarray | None = None,
 ) -> np.ndarray:
     """m(D, theta) of eq. 11 for every row of ``thetas`` (M, d); returns (M,).
+
+    With ``starts`` (M, S), every rollout of ``thetas[i]`` starts from ``starts[i]`` instead of the drawn
+    initial states (the policy noise is still the common one): the model's expected return of theta from
+    that one state, m(D, theta | s_0).
 
     A simulated episode whose state or reward stops being finite (a diverging linear model) ends there
     with no further reward.
     """
     thetas = np.atleast_2d(np.asarray(thetas, dtype=float))
+    if starts is not None:
+        starts = np.atleast_2d(np.asarray(starts, dtype=float))
+        if starts.shape != (thetas.shape[0], draws.initial_states.shape[1]):
+            raise ValueError(f"starts must be {(thetas.shape[0], draws.initial_states.shape[1])}")
     with np.errstate(over="ignore", invalid="ignore"):
-        return _model_mean(thetas, model, policy, termination, draws, horizon_reward)
+        return _model_mean(thetas, model, policy, termination, draws, horizon_reward, starts)
 
 
-def _model_mean(thetas, model, policy, termination, draws, horizon_reward) -> np.ndarray:
+def _model_mean(thetas, model, policy, termination, draws, horizon_reward, starts=None) -> np.ndarray:
     M, N = thetas.shape[0], draws.n_rollouts
     returns = np.zeros(M * N)
     active = np.arange(M * N)  # rows still running, as indices into returns
     rollout = np.tile(np.arange(N), M)  # which common-random-number stream each row uses
     theta_rows = np.repeat(thetas, N, axis=0)
     linear = policy.linear_form(theta_rows)  # the policy as weights . s + bias, when its features allow
-    states = draws.initial_states[rollout]
+    states = draws.initial_states[rollout] if starts is None else np.repeat(starts, N, axis=0)
     running_return = np.zeros(M * N)
     last_step = draws.horizon - 1
     state_space = model.state_space
