@@ -240,6 +240,13 @@ def worker_process(kind, address, ids, lanes, options, go, results) -> None:
     """Threads for ``ids`` (one per worker id) on ``address``; puts one summary per thread on ``results``."""
     if options.get("workers_nice"):  # the load generators give the server the CPU first (see --workers-nice)
         os.nice(options["workers_nice"])
+    # What the threads import, imported here before they start: with sixteen threads importing at once, one
+    # died of a RecursionError in numpy's lazy import of numpy.random in a 600 s soak (mboa/__init__.py now
+    # imports numpy.random first; these imports keep the threads from importing anything concurrently).
+    import mboa.client  # noqa: F401
+    import mboa.client.worker  # noqa: F401
+    import mboa.sims.cartpole  # noqa: F401
+
     go_here, stop = threading.Event(), threading.Event()
     tallies = [Tally() for _ in ids]
     threads = []
@@ -611,6 +618,7 @@ def main(argv: list[str] | None = None) -> int:
             + (f"-nice-{args.workers_nice}" if args.workers_nice else "")
             + ("" if args.mboa_workers else "-boa")
             + (f"-{args.cheap_trials}-trials" if args.cheap_trials != 1000 else "")
+            + (f"-{args.seconds:g}-s" if args.seconds != 60 else "")
         )
         write_section(args.out, key, text)
     return 0

@@ -11,4 +11,9 @@ The distribution installs one import namespace; the repository keeps each part i
 - ``mboa.bench``: benchmarks and the demo; ``pip install 'mboa[server,bench]'``.
 """
 
+# numpy 2 imports numpy.random on the first use of np.random; threads that get there at once (the server's
+# ask threads, a worker's) can then meet a half-initialized module (a RecursionError seen in a soak's
+# workers). Imported here, before any thread of ours starts.
+import numpy.random  # noqa: E402, F401
+
 __version__ = "0.2.0"

@@ -54,6 +54,7 @@ from mboa.client.schema import (
     compile_termination_reward_features,
 )
 from mboa.service.optimizer.acquisition import expected_improvement, log_expected_improvement
+from mboa.service.optimizer.blas import one_blas_thread
 from mboa.service.optimizer.direct import direct_minimize
 from mboa.service.optimizer.gp import GPFit, GPPosterior, Hyperparameters, fit_gp, fixed_gp_fit
 from mboa.service.optimizer.models import EpisodeData, StateSpace, learn_model
@@ -465,6 +466,10 @@ class Optimizer:
             yield self._ask_one(key)
 
     def _ask_one(self, key: int | None) -> Suggestion:
+        with one_blas_thread():  # blas.py: small matrices, where more BLAS threads only slow an ask down
+            return self._ask_one_pinned(key)
+
+    def _ask_one_pinned(self, key: int | None) -> Suggestion:
         started = time.perf_counter()
         key = self._next_key if key is None else key
         if key in self._running:
@@ -493,6 +498,10 @@ class Optimizer:
         """
         if self._data is not None and self._data.n_complete == self.n_complete:
             return self._data
+        with one_blas_thread():
+            return self._data_version_pinned()
+
+    def _data_version_pinned(self) -> DataVersion:
         timings = {"model_fit": 0.0, "model_rollouts": 0.0, "gp_fit": 0.0}
         rng = np.random.default_rng([self.spec.seed, DATA_VERSION_STREAM, self.n_complete])
         X = np.array([o.theta for o in self._observations])
