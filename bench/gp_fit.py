@@ -27,8 +27,7 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 import scipy  # noqa: E402
-from scipy.linalg import LinAlgError, cho_solve  # noqa: E402
-from scipy.optimize import minimize  # noqa: E402
+from scipy.linalg import cho_solve  # noqa: E402
 
 from mboa.bench.results import write_result  # noqa: E402
 from mboa.service.optimizer import gp  # noqa: E402
@@ -79,23 +78,7 @@ def _old_fit_gp(X, y, prior_mean, *, kernel, restarts, rng) -> gp.GPFit:
     starts = [gp._default_theta(X, y, prior_mean, n_length)]
     starts += list(gen.uniform(bounds[:, 0], bounds[:, 1], size=(restarts - 1, bounds.shape[0])))
     D2 = gp._pairwise_sq_diffs(X, kernel)
-    best_theta, best_value = None, np.inf
-    for theta0 in starts:
-        theta0 = np.clip(theta0, bounds[:, 0], bounds[:, 1])
-        try:
-            res = minimize(
-                _old_negative_lml_and_grad,
-                theta0,
-                args=(D2, y, prior_mean),
-                jac=True,
-                method="L-BFGS-B",
-                bounds=bounds,
-                options={"maxiter": 500, "ftol": 1e-12, "gtol": 1e-7},
-            )
-        except LinAlgError:
-            continue
-        if np.isfinite(res.fun) and res.fun < best_value:
-            best_theta, best_value = np.clip(res.x, bounds[:, 0], bounds[:, 1]), float(res.fun)
+    best_theta = gp.best_of_starts(_old_negative_lml_and_grad, (D2, y, prior_mean), starts, bounds)
     value, _, beta, clipped = _old_objective(best_theta, D2, y, prior_mean)
     return gp.GPFit(gp._theta_to_hp(best_theta), float(beta), bool(clipped), -value)
 

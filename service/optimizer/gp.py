@@ -24,6 +24,7 @@ definite a small diagonal jitter is added (see :data:`JITTER_START`). Pure numpy
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,6 +44,7 @@ __all__ = [
     "log_marginal_likelihood",
     "profiled_beta",
     "fit_gp",
+    "best_of_starts",
     "fixed_gp_fit",
 ]
 
@@ -539,14 +541,38 @@ def fit_gp(
     starts += list(gen.uniform(bounds[:, 0], bounds[:, 1], size=(restarts - 1, bounds.shape[0])))
 
     terms = _PairTerms(X, kernel)
+    best_theta = best_of_starts(_negative_lml_and_grad, (terms, y, m), starts, bounds)
+    value, _, beta, clipped = _objective(best_theta, terms, y, m)
+    return GPFit(
+        hyperparameters=_theta_to_hp(best_theta),
+        beta=float(beta),
+        beta_clipped=bool(clipped),
+        log_marginal_likelihood=-value,
+    )
+
+
+def best_of_starts(
+    negative_lml_and_grad: Callable[..., tuple[float, np.ndarray]],
+    args: tuple,
+    starts: list[np.ndarray],
+    bounds: np.ndarray,
+) -> np.ndarray:
+    """The maximum of eq. 15 over the log hyperparameters: L-BFGS-B from every start (clipped into
+    ``bounds``) on ``negative_lml_and_grad(theta, *args)``, the best optimum found, clipped into ``bounds``.
+
+    Raises
+    ------
+    LinAlgError
+        When no start gave a finite optimum.
+    """
     best_theta, best_value = None, np.inf
     for theta0 in starts:
         theta0 = np.clip(theta0, bounds[:, 0], bounds[:, 1])
         try:
             res = minimize(
-                _negative_lml_and_grad,
+                negative_lml_and_grad,
                 theta0,
-                args=(terms, y, m),
+                args=args,
                 jac=True,
                 method="L-BFGS-B",
                 bounds=bounds,
@@ -558,14 +584,7 @@ def fit_gp(
             best_theta, best_value = np.clip(res.x, bounds[:, 0], bounds[:, 1]), float(res.fun)
     if best_theta is None:
         raise LinAlgError("marginal-likelihood optimization failed from every starting point")
-
-    value, _, beta, clipped = _objective(best_theta, terms, y, m)
-    return GPFit(
-        hyperparameters=_theta_to_hp(best_theta),
-        beta=float(beta),
-        beta_clipped=bool(clipped),
-        log_marginal_likelihood=-value,
-    )
+    return best_theta
 
 
 def fixed_gp_fit(X: np.ndarray, y: np.ndarray, prior_mean: np.ndarray | None, hp: Hyperparameters) -> GPFit:
