@@ -93,7 +93,7 @@ def run(algorithm: str, seed: int, episodes: int, reevaluate: int, spec_path: Pa
         record.ask_seconds.append(suggestion.info.seconds)
     if algorithm == "mboa":  # what GET /v1/studies/{name}/diagnostics gives for the same study
         record.diagnostics = model_diagnostics(
-            spec, played, list(zip(record.model_mean, record.returns, strict=True)), record.beta
+            spec, played, list(zip(record.model_mean, record.returns, strict=True)), record.beta, thetas
         )
     record.best_theta = recommend(optimizer)
     record.luckiest_theta = thetas[int(np.argmax(record.returns))]
@@ -222,20 +222,23 @@ def diagnostics_report(runs: list[Run]) -> list[str]:
         "episodes",
         "",
         "Held-out one-step RMSE of the learned model (K-fold over episodes) per state dimension (angle, speed), "
-        "against predicting no change; the reward model's; the correlation of m(theta) with the returns; the "
-        "warnings.",
+        "against predicting no change; the reward model's; the correlation of m(theta) at ask time with the "
+        "returns; the correlation of each episode's return with the model's prediction of it from its own first "
+        "state (the model fitted without its fold); the warnings.",
         "",
-        "| seed | angle RMSE (no change) | speed RMSE (no change) | reward RMSE | m-return correlation | warnings |",
-        "|---|---|---|---|---|---|",
+        "| seed | angle RMSE (no change) | speed RMSE (no change) | reward RMSE | m-return correlation | "
+        "held-out return correlation | warnings |",
+        "|---|---|---|---|---|---|---|",
     ]
     for r in runs:
         d = r.diagnostics
         angle, speed = d.state_rmse
         naive_angle, naive_speed = d.no_change_rmse
         correlation = "-" if d.model_return_correlation is None else f"{d.model_return_correlation:.2f}"
+        held_out = "-" if d.held_out_return_correlation is None else f"{d.held_out_return_correlation:.3f}"
         lines.append(
             f"| {r.seed} | {angle:.2e} ({naive_angle:.2e}) | {speed:.2e} ({naive_speed:.2e}) | "
-            f"{d.reward_rmse:.2e} | {correlation} | {len(d.warnings)} |"
+            f"{d.reward_rmse:.2e} | {correlation} | {held_out} | {len(d.warnings)} |"
         )
     lines += [
         "",

@@ -708,6 +708,17 @@ class ModelDiagnostics(_Strict):
     n_model_returns: int = Field(
         default=0, description="the complete trials with a recorded m(theta): the correlation's sample size"
     )
+    held_out_return_correlation: float | None = Field(
+        default=None,
+        description="Pearson correlation of each stored episode's return with the model's prediction of it: "
+        "for the episode's theta, from its own first state, by the models (eq. 18) fitted without its fold, "
+        "rolled out as eq. 11 does. Where episodes start from different states this is the test of the "
+        "model; m(theta) at ask time averages over the first states. None with fewer than 3 episodes or "
+        "constant values",
+    )
+    n_held_out_returns: int = Field(
+        default=0, description="the episodes predicted for held_out_return_correlation"
+    )
     beta_recent: list[float] = Field(
         default_factory=list,
         description="beta of eq. 16 (the weight of m in the GP's prior mean, clipped to [0, 1]) at the "

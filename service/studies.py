@@ -1236,15 +1236,16 @@ class Studies:
             trials = sorted(state.trials.values(), key=lambda t: t.id)
         complete = sorted((t for t in trials if t.state == "complete"), key=lambda t: (t.completed_at, t.id))
         stored = self.store.trajectories(name)
+        with_episode = [t for t in complete if stored.get(t.id) is not None]
         episodes = [
             EpisodeData(s.states, s.actions, s.rewards, s.terminated)
-            for s in (stored.get(t.id) for t in complete)
-            if s is not None
+            for s in (stored[t.id] for t in with_episode)
         ]
+        thetas = [t.theta for t in with_episode]
         infos = {t.id: json.loads(t.info_json) for t in trials}
         model_returns = [(infos[t.id].get("model_mean"), t.value) for t in complete]
         betas = [infos[t.id].get("beta") for t in trials]
-        return self._compute.call(model_diagnostics, state.spec, episodes, model_returns, betas)
+        return self._compute.call(model_diagnostics, state.spec, episodes, model_returns, betas, thetas)
 
     # -- background ----------------------------------------------------------------------------------------
     def start_lease_watcher(self, interval: float = 1.0) -> None:

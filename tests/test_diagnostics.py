@@ -19,6 +19,7 @@ from mboa.client.schema import ModelDiagnostics, StudySpec, Trial
 from mboa.client.worker import BetaWatch, run_episode, run_worker
 from mboa.service.optimizer.diagnostics import (
     episode_folds,
+    held_out_returns,
     model_diagnostics,
     model_return_correlation,
     one_step_errors,
@@ -357,6 +358,61 @@ def test_weak_or_negative_correlations_and_far_off_model_returns_are_warnings() 
     far = [(36912.0, -1500.0), (30000.0, -900.0), (41000.0, -1200.0), (35000.0, -300.0)]
     (warning,) = [w for w in model_diagnostics(preset(), episodes, far, []).warnings if "far outside" in w]
     assert "median 3.596e+04" in warning and "from -1500 to -300" in warning
+
+
+def pendulum_runs(n: int, seed: int):
+    """``n`` Pendulum-v1 episodes (docs/specs/pendulum-v1.json, deterministic policy) of random thetas, with
+    the thetas."""
+    import json
+
+    from mboa.client.gym import PENDULUM_ANGLE_ID, make_gym_env
+    from tests.conftest import ROOT
+
+    spec = StudySpec.model_validate(json.loads((ROOT / "docs" / "specs" / "pendulum-v1.json").read_text()))
+    env, policy, rng = make_gym_env(PENDULUM_ANGLE_ID, spec), Policy(spec.policy), np.random.default_rng(seed)
+    episodes, thetas = [], []
+    for _ in range(n):
+        theta = rng.uniform(-1.0, 1.0, spec.n_params)
+        _, trajectory = run_episode(env, policy, theta, rng, spec.model.horizon)
+        episodes.append(episode_from(trajectory))
+        thetas.append(theta)
+    return spec, episodes, thetas
+
+
+def test_held_out_returns_are_the_episodes_returns_where_the_model_is_exact_and_need_no_warning() -> None:
+    # Pendulum's model is exact in its features (eq. 18): the model fitted without an episode predicts its
+    # return from its first state; m at ask time, an average over first states, need not rank single
+    # episodes, and with held-out returns this good a weak m-correlation is no warning.
+    spec, episodes, thetas = pendulum_runs(6, seed=11)
+    predicted, realized = held_out_returns(spec, episodes, thetas)
+    np.testing.assert_allclose(realized, [float(np.sum(e.rewards)) for e in episodes], rtol=1e-12)
+    # Up to what a swing's sensitivity makes of the angle's one-step error of about 1e-3 over 200 steps.
+    np.testing.assert_allclose(predicted, realized, rtol=0.25, atol=2.0)
+    weak_at_ask = [(float(np.mean(realized)), value) for value in realized[::-1]]  # no ranking at all
+    diagnostics = model_diagnostics(spec, episodes, weak_at_ask, [], thetas)
+    assert diagnostics.held_out_return_correlation == pytest.approx(
+        pearsonr(predicted, realized).statistic, rel=1e-9
+    )
+    assert diagnostics.held_out_return_correlation > 0.95 and diagnostics.n_held_out_returns == 6
+    assert not [w for w in diagnostics.warnings if "correlat" in w], diagnostics.warnings
+    without = model_diagnostics(spec, episodes, [(1.0, 2.0), (2.0, 1.0), (3.0, 2.5), (4.0, 1.5)], [])
+    assert without.held_out_return_correlation is None
+    assert [w for w in without.warnings if w.startswith("m(theta) at ask time correlates")]
+
+
+def test_returns_a_wrong_model_cannot_predict_are_a_warning() -> None:
+    # Without sin(theta) the model has no gravity: on the same episodes where the exact features predict
+    # every return, it predicts none of them, and the diagnostics say so.
+    spec, episodes, thetas = pendulum_runs(8, seed=12)
+    exact = model_diagnostics(spec, episodes, [], [], thetas)
+    assert exact.held_out_return_correlation > 0.95 and exact.warnings == []
+    no_gravity = spec.model_copy(
+        update={"model": spec.model.model_copy(update={"transition_features": ("a[0]",)})}
+    )
+    diagnostics = model_diagnostics(no_gravity, episodes, [], [], thetas)
+    assert diagnostics.held_out_return_correlation < 0.5
+    (warning,) = [w for w in diagnostics.warnings if "predicts that episode's return" in w]
+    assert f"correlation of {diagnostics.held_out_return_correlation:.2f} over 8 episodes" in warning
 
 
 def test_a_study_without_a_model_or_with_one_episode_reports_none() -> None:

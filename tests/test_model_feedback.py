@@ -38,9 +38,11 @@ def test_trials_and_diagnostics_show_the_model_and_both_transports_agree(zenoh_s
         [episodes[i] for i in order],
         [(trials[i].model_mean, trials[i].return_) for i in order],
         [t.beta for t in trials],
+        [np.array(trials[i].theta) for i in order],
     )
     assert reported == expected
     assert reported.n_episodes == 5 and len(reported.state_rmse) == 4
+    assert reported.held_out_return_correlation is not None and reported.n_held_out_returns == 5
     assert reported.model_return_correlation is not None and reported.beta_recent == [
         t.beta for t in acquired
     ]

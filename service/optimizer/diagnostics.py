@@ -26,23 +26,33 @@ and the betas of the last asks.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
+from mboa.client.policies import Policy
 from mboa.client.schema import (
     LOW_BETA,
     LOW_BETA_ASKS,
     ModelDiagnostics,
     StudySpec,
     compile_model_features,
+    compile_termination_reward_features,
 )
-from mboa.service.optimizer.models import EpisodeData, StateSpace, learn_model, stack_transitions
+from mboa.service.optimizer.models import (
+    EpisodeData,
+    LinearModel,
+    StateSpace,
+    learn_model,
+    stack_transitions,
+)
+from mboa.service.optimizer.rollouts import Termination, draw_common_random_numbers, model_mean
 
 DEFAULT_FOLDS = 5  # K of the cross-validation over episodes (fewer episodes: leave one episode out)
 BETA_RECENT = 10  # how many of the last asks' betas a diagnostics reply shows
 WEAK_CORRELATION = 0.5  # a correlation of m(theta) with the returns below this ranks policies poorly
+HELD_OUT_STREAM = 3  # the held-out returns' policy noise: default_rng([seed, 3]), apart from the optimizer's
 
 
 @dataclass(frozen=True)
@@ -93,7 +103,6 @@ def one_step_errors(
     if len(episodes) < 2:
         return None
     model_spec = spec.model
-    transition_features, reward_features, _ = compile_model_features(spec)
     state_space = StateSpace.from_model_spec(model_spec, spec.policy.observation_size)
     fold = episode_folds(len(episodes), folds)
     n_folds = int(fold.max()) + 1
@@ -101,16 +110,7 @@ def one_step_errors(
     model_sse, no_change_sse = np.zeros(S), np.zeros(S)
     reward_sse, n_transitions, n_reward_steps = 0.0, 0, 0
     with np.errstate(over="ignore", invalid="ignore"):
-        for k in range(n_folds):
-            model = learn_model(
-                [e for e, f in zip(episodes, fold, strict=True) if f != k],
-                transition_features,
-                reward_features,
-                horizon=model_spec.horizon,
-                horizon_reward=model_spec.horizon_reward,
-                ridge=model_spec.ridge,
-                state_space=state_space,
-            )
+        for k, model in _fold_models(spec, episodes, fold):
             held_out = [e for e, f in zip(episodes, fold, strict=True) if f == k]
             s, a, s_next, r, reward_mask = stack_transitions(
                 held_out, model_spec.horizon, model_spec.horizon_reward
@@ -140,6 +140,78 @@ def one_step_errors(
         reward_rmse=float(np.sqrt(reward_sse / n_reward_steps)) if n_reward_steps else None,
         n_reward_steps=n_reward_steps,
     )
+
+
+def _fold_models(
+    spec: StudySpec, episodes: Sequence[EpisodeData], fold: np.ndarray
+) -> Iterator[tuple[int, LinearModel]]:
+    """(k, the models of eq. 18 fitted on every episode outside fold k), for each fold, as the optimizer fits
+    them (the spec's features, ridge, horizon reward and state space)."""
+    model_spec = spec.model
+    transition_features, reward_features, _ = compile_model_features(spec)
+    state_space = StateSpace.from_model_spec(model_spec, spec.policy.observation_size)
+    for k in range(int(fold.max()) + 1):
+        yield (
+            k,
+            learn_model(
+                [e for e, f in zip(episodes, fold, strict=True) if f != k],
+                transition_features,
+                reward_features,
+                horizon=model_spec.horizon,
+                horizon_reward=model_spec.horizon_reward,
+                ridge=model_spec.ridge,
+                state_space=state_space,
+            ),
+        )
+
+
+def held_out_returns(
+    spec: StudySpec,
+    episodes: Sequence[EpisodeData],
+    thetas: Sequence[np.ndarray],
+    *,
+    folds: int = DEFAULT_FOLDS,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """(predicted, realized) return of every episode with a step: predicted for its theta from its own first
+    state by the models fitted without its fold, rolled out as eq. 11 does (the spec's number of rollouts of
+    the policy's noise); realized, the sum of its rewards (the horizon reward included). None with fewer than
+    2 such episodes, or without a model section.
+
+    Where episodes start from different states, m(theta) at ask time (the average over the observed first
+    states) correlates with single episodes only as far as the start matters less than the policy; this
+    asks the model about the episode that happened.
+    """
+    if spec.model is None:
+        return None
+    pairs = [(e, np.asarray(t, dtype=float)) for e, t in zip(episodes, thetas, strict=True) if len(e.rewards)]
+    if len(pairs) < 2:
+        return None
+    episodes = [e for e, _ in pairs]
+    tried = np.array([t for _, t in pairs])
+    first_states = np.array([e.states[0] for e in episodes])
+    model_spec = spec.model
+    policy = Policy(spec.policy)
+    _, _, termination_features = compile_model_features(spec)
+    termination = Termination.from_rules(
+        termination_features, model_spec.termination, compile_termination_reward_features(spec)
+    )
+    rng = np.random.default_rng([spec.seed, HELD_OUT_STREAM])
+    draws = draw_common_random_numbers(rng, first_states, policy, model_spec.rollouts, model_spec.horizon)
+    fold = episode_folds(len(episodes), folds)
+    predicted = np.empty(len(episodes))
+    for k, model in _fold_models(spec, episodes, fold):  # one batch of rollouts per fold
+        rows = np.flatnonzero(fold == k)
+        predicted[rows] = model_mean(
+            tried[rows],
+            model,
+            policy,
+            termination,
+            draws,
+            model_spec.horizon_reward,
+            starts=first_states[rows],
+        )
+    realized = np.array([float(np.sum(e.rewards)) for e in episodes])
+    return predicted, realized
 
 
 def _finite_pairs(
@@ -186,6 +258,7 @@ def model_diagnostics(
     episodes: Sequence[EpisodeData],
     model_returns: Sequence[tuple[float | None, float]],
     recent_betas: Sequence[float | None],
+    thetas: Sequence[np.ndarray] | None = None,
     *,
     folds: int = DEFAULT_FOLDS,
 ) -> ModelDiagnostics:
@@ -202,8 +275,12 @@ def model_diagnostics(
     recent_betas
         beta of the study's asks, oldest first (None for asks that fitted none); the last ``BETA_RECENT``
         are reported, and the warning about a low beta looks at the whole stretch at the end.
+    thetas
+        The theta of each of ``episodes`` (same order), for :func:`held_out_returns`; None leaves it out.
     """
     errors = one_step_errors(spec, episodes, folds=folds)
+    held_out = None if thetas is None else held_out_returns(spec, episodes, thetas, folds=folds)
+    held_out_correlation = None if held_out is None else model_return_correlation(*held_out)
     lengths = [len(e.rewards) for e in episodes if len(e.rewards) > 0]
     means = [m for m, _ in model_returns]
     values = [v for _, v in model_returns]
@@ -239,7 +316,16 @@ def model_diagnostics(
                 )
         if errors.reward_rmse is not None and not np.isfinite(errors.reward_rmse):
             warnings.append("the reward model's held-out prediction is not finite (the fit diverges)")
-    if correlation is not None and correlation < WEAK_CORRELATION:
+    predicts_episodes = held_out_correlation is not None and held_out_correlation >= WEAK_CORRELATION
+    if held_out_correlation is not None and not predicts_episodes:
+        warnings.append(
+            f"the model fitted without an episode predicts that episode's return from its first state with a "
+            f"correlation of {held_out_correlation:.2f} over {len(held_out[0])} episodes: its rollouts (eq. 11) "
+            "do not follow the task"
+        )
+    # A weak m(theta) at ask time is a warning only when the model does not predict the episodes either:
+    # where it does, the returns vary with where an episode starts (m averages over the first states).
+    if correlation is not None and correlation < WEAK_CORRELATION and not predicts_episodes:
         warnings.append(
             f"m(theta) at ask time correlates {'negatively' if correlation < 0 else 'weakly'} with the realized "
             f"returns (r = {correlation:.2f} over {len(x)} trials): the model's rollouts (eq. 11) do not rank "
@@ -265,6 +351,8 @@ def model_diagnostics(
         reward_rmse=reward_rmse,
         model_return_correlation=correlation,
         n_model_returns=len(x),
+        held_out_return_correlation=held_out_correlation,
+        n_held_out_returns=0 if held_out is None else len(held_out[0]),
         beta_recent=betas[-BETA_RECENT:],
         warnings=warnings,
     )
