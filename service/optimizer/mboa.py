@@ -690,10 +690,14 @@ class Optimizer:
             )
             return np.clip(m / scale, -MODEL_MEAN_CLIP, MODEL_MEAN_CLIP)
 
-        def from_own_starts(X: np.ndarray) -> np.ndarray:
-            return prior_mean(X, initial_states)
+        memo = ModelMeanMemo(prior_mean, self.d)
+        one_start = bool(np.all(initial_states == initial_states[0]))
 
-        return ModelMeanMemo(prior_mean, self.d), from_own_starts
+        def from_own_starts(X: np.ndarray) -> np.ndarray:
+            # Every episode from one state: the own-start returns are m(D, theta_i) itself, already memoized.
+            return memo(X)[0] if one_start else prior_mean(X, initial_states)
+
+        return memo, from_own_starts
 
     def _fit_gp(
         self,
