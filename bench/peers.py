@@ -1,0 +1,763 @@
+"""This project's BOA (and MBOA) against two GP/EI peers: Optuna's ``GPSampler`` and scikit-optimize's
+``Optimizer(base_estimator="GP", acq_func="EI")``.
+
+Three parts, each selectable with ``--part``:
+
+- ``latency``: the time from a told result to the next suggestion at n = 25, 50, 100, 200 and 400 told
+  random points (the same points for every method), on Branin, Hartmann-6 and Levy-8. Each repetition is a
+  fresh optimizer that holds n - 1 points (untimed), then is told the n-th and asked (timed): what a worker
+  sees after its tell. This project's ``Optimizer.tell`` only stores, its ask fits the GP (no warm start
+  from an earlier fit) and maximizes EI; Optuna's ``add_trial`` stores and its ``study.ask()`` runs
+  ``GPSampler.sample_relative`` (GP fit and acquisition search); scikit-optimize's ``tell`` fits the GP and
+  computes the next point, its ``ask`` hands it out. So every method is timed over tell + ask, cold. Optuna
+  alone keeps a cache between asks (the kernel parameters of the previous fit start the next fit): the
+  ``optuna-warm`` rows time the same ask with that cache filled by an untimed ask at n - 1 points (that
+  trial is then failed, so it is not data), which is Optuna's steady state in a sequential study.
+- ``regret``: simple regret (best value found so far minus the true minimum) per trial, 10 seeds, 60 trials
+  on Branin and Hartmann-6 and 80 on Levy-8, each method with its own default initial design.
+- ``tasks``: MBOA on the cart-pole and mountain-car presets (in-process, as ``bench/task_returns.py``)
+  against BOA and the peers treating the episode return as a black box of theta in [-1, 1]^d, with the
+  same episode runner and the same episode random numbers per seed.
+
+Test functions are minimized by the peers and their negation maximized by this project's BOA, whose search
+box [-1, 1]^d is mapped affinely onto the function's domain. The peers search the function's own box.
+
+The peers live in the ``bench`` extra (``pip install -e '.[bench]'``, PyTorch included); they are imported
+inside the functions that use them, so the test functions here and ``--help`` need none of them.
+
+    python -m mboa.bench.peers [--part latency|regret|tasks|all] [--seeds 10] [--write docs/results/peers.md]
+"""
+
+from __future__ import annotations
+
+import os
+
+if __name__ == "__main__":  # one BLAS/OpenMP thread for every method, before the peers load their libraries
+    for _variable in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[_variable] = "1"
+
+import argparse  # noqa: E402
+import csv  # noqa: E402
+import platform  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+import warnings  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+SIZES = (25, 50, 100, 200, 400)
+METHODS = ("boa", "optuna", "skopt")
+LATENCY_METHODS = ("boa", "optuna", "optuna-warm", "skopt")
+TASK_METHODS = ("mboa", "boa", "optuna", "skopt")
+REGRET_AT = (10, 20, 30, 40, 50, 60)
+
+
+# -- test functions (minimization form, vectorized over the last axis) ------------------------------------
+def branin(x: np.ndarray) -> np.ndarray:
+    """Branin-Hoo on [-5, 10] x [0, 15]; minimum 0.397887 at (-pi, 12.275), (pi, 2.275), (9.42478, 2.475)."""
+    x = np.asarray(x, dtype=float)
+    x1, x2 = x[..., 0], x[..., 1]
+    b, c, t = 5.1 / (4 * np.pi**2), 5 / np.pi, 1 / (8 * np.pi)
+    return (x2 - b * x1**2 + c * x1 - 6) ** 2 + 10 * (1 - t) * np.cos(x1) + 10
+
+
+_H6_ALPHA = np.array([1.0, 1.2, 3.0, 3.2])
+_H6_A = np.array(
+    [
+        [10, 3, 17, 3.5, 1.7, 8],
+        [0.05, 10, 17, 0.1, 8, 14],
+        [3, 3.5, 1.7, 10, 17, 8],
+        [17, 8, 0.05, 10, 0.1, 14],
+    ]
+)
+_H6_P = 1e-4 * np.array(
+    [
+        [1312, 1696, 5569, 124, 8283, 5886],
+        [2329, 4135, 8307, 3736, 1004, 9991],
+        [2348, 1451, 3522, 2883, 3047, 6650],
+        [4047, 8828, 8732, 5743, 1091, 381],
+    ]
+)
+
+
+def hartmann6(x: np.ndarray) -> np.ndarray:
+    """Hartmann-6 on [0, 1]^6; minimum -3.32237 at (0.20169, 0.150011, 0.476874, 0.275332, 0.311652, 0.6573)."""
+    x = np.asarray(x, dtype=float)
+    inner = np.sum(_H6_A * (x[..., None, :] - _H6_P) ** 2, axis=-1)
+    return -np.sum(_H6_ALPHA * np.exp(-inner), axis=-1)
+
+
+def levy(x: np.ndarray) -> np.ndarray:
+    """Levy in any dimension on [-10, 10]^d; minimum 0 at (1, ..., 1)."""
+    w = 1 + (np.asarray(x, dtype=float) - 1) / 4
+    first = np.sin(np.pi * w[..., 0]) ** 2
+    middle = np.sum((w[..., :-1] - 1) ** 2 * (1 + 10 * np.sin(np.pi * w[..., :-1] + 1) ** 2), axis=-1)
+    last = (w[..., -1] - 1) ** 2 * (1 + np.sin(2 * np.pi * w[..., -1]) ** 2)
+    return first + middle + last
+
+
+@dataclass(frozen=True)
+class Problem:
+    name: str
+    function: Callable[[np.ndarray], np.ndarray]
+    lower: np.ndarray
+    upper: np.ndarray
+    minimum: float
+    minimizers: np.ndarray
+    trials: int
+
+    @property
+    def dim(self) -> int:
+        return len(self.lower)
+
+    def __call__(self, x) -> float:
+        return float(self.function(np.asarray(x, dtype=float)))
+
+
+PROBLEMS = {
+    "branin": Problem(
+        "branin",
+        branin,
+        np.array([-5.0, 0.0]),
+        np.array([10.0, 15.0]),
+        0.397887357729738,
+        np.array([[-np.pi, 12.275], [np.pi, 2.275], [3 * np.pi, 2.475]]),
+        60,
+    ),
+    "hartmann6": Problem(
+        "hartmann6",
+        hartmann6,
+        np.zeros(6),
+        np.ones(6),
+        -3.32236801141551,
+        np.array([[0.20168952, 0.15001069, 0.47687398, 0.27533243, 0.31165162, 0.65730054]]),
+        60,
+    ),
+    "levy8": Problem("levy8", levy, np.full(8, -10.0), np.full(8, 10.0), 0.0, np.ones((1, 8)), 80),
+}
+
+
+def to_domain(u: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """[-1, 1]^d (this project's search box) onto [lower, upper]."""
+    return lower + (np.asarray(u, dtype=float) + 1) / 2 * (upper - lower)
+
+
+def from_domain(x: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """[lower, upper] onto [-1, 1]^d, the inverse of :func:`to_domain`."""
+    return 2 * (np.asarray(x, dtype=float) - lower) / (upper - lower) - 1
+
+
+def boa_spec(dim: int, seed: int, kernel: str = "se", name: str = "peers"):
+    """This project's BOA study of a d-dimensional black box: every setting at the StudySpec default (the
+    ``se`` kernel with 5 restarts, log EI maximized by DIRECT with budget 400, one random initial theta);
+    the policy section only sets d (a linear policy on a d-dimensional observation, never run)."""
+    from mboa.client.schema import StudySpec
+
+    return StudySpec.model_validate(
+        {
+            "name": name,
+            "algorithm": "boa",
+            "seed": seed,
+            "gp": {"kernel": kernel},
+            "policy": {
+                "family": "linear_gaussian",
+                "observation_size": dim,
+                "features": [f"s[{i}]" for i in range(dim)],
+                "action_low": [-1.0],
+                "action_high": [1.0],
+            },
+        }
+    )
+
+
+# -- the methods: suggest(), told(x, y), preload(X, y); x in the box [lower, upper], y minimized ------------
+class BoaMethod:
+    """This project's ``Optimizer`` on [-1, 1]^d, maximizing -f of the mapped theta."""
+
+    def __init__(self, lower, upper, seed: int, kernel: str = "se", spec=None):
+        from mboa.service.optimizer import Optimizer
+
+        self.lower, self.upper = np.asarray(lower, float), np.asarray(upper, float)
+        self.optimizer = Optimizer(spec if spec is not None else boa_spec(len(self.lower), seed, kernel))
+        self._key: int | None = None
+
+    def suggest(self) -> np.ndarray:
+        suggestion = self.optimizer.ask()
+        self._key = suggestion.key
+        return to_domain(suggestion.theta, self.lower, self.upper)
+
+    def told(self, x, y: float) -> None:
+        self.optimizer.tell(self._key, -float(y))
+
+    def preload(self, X, y) -> None:
+        for xi, yi in zip(X, y, strict=True):
+            self.optimizer.observe(np.clip(from_domain(xi, self.lower, self.upper), -1, 1), -float(yi))
+
+
+class OptunaMethod:
+    """Optuna's ``GPSampler(seed=seed)`` at its defaults (10 random startup trials), minimizing."""
+
+    def __init__(self, lower, upper, seed: int):
+        import optuna
+
+        self.optuna = optuna
+        optuna.logging.set_verbosity(optuna.logging.WARNING)
+        self.lower, self.upper = np.asarray(lower, float), np.asarray(upper, float)
+        self.distributions = {
+            f"x{i}": optuna.distributions.FloatDistribution(float(lo), float(hi))
+            for i, (lo, hi) in enumerate(zip(self.lower, self.upper, strict=True))
+        }
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            self.sampler = optuna.samplers.GPSampler(seed=seed)
+        self.study = optuna.create_study(direction="minimize", sampler=self.sampler)
+        self._trial = None
+
+    def suggest(self) -> np.ndarray:
+        self._trial = self.study.ask()  # Trial() runs sampler.sample_relative: the GP fit and the EI search
+        return np.array([self._trial.suggest_float(k, d.low, d.high) for k, d in self.distributions.items()])
+
+    def told(self, x, y: float) -> None:
+        self.study.tell(self._trial, float(y))
+
+    def fail_pending(self) -> None:
+        self.study.tell(self._trial, state=self.optuna.trial.TrialState.FAIL)
+
+    def preload(self, X, y) -> None:
+        create = self.optuna.trial.create_trial
+        self.study.add_trials(
+            [
+                create(
+                    params={k: float(v) for k, v in zip(self.distributions, xi, strict=True)},
+                    distributions=self.distributions,
+                    value=float(yi),
+                )
+                for xi, yi in zip(X, y, strict=True)
+            ]
+        )
+
+
+class SkoptMethod:
+    """scikit-optimize's ``Optimizer(base_estimator="GP", acq_func="EI")`` at its other defaults (10 random
+    initial points; the acquisition maximized by L-BFGS-B from the best of 10 000 random points)."""
+
+    def __init__(self, lower, upper, seed: int):
+        from skopt import Optimizer as SkOptimizer
+
+        self.lower, self.upper = np.asarray(lower, float), np.asarray(upper, float)
+        dims = [(float(lo), float(hi)) for lo, hi in zip(self.lower, self.upper, strict=True)]
+        self.optimizer = SkOptimizer(dims, base_estimator="GP", acq_func="EI", random_state=seed)
+
+    def suggest(self) -> np.ndarray:
+        return np.array(self.optimizer.ask(), dtype=float)
+
+    def told(self, x, y: float) -> None:
+        self.optimizer.tell([float(v) for v in x], float(y))  # fits the GP and computes the next point
+
+    def preload(self, X, y) -> None:
+        self.optimizer.tell([[float(v) for v in xi] for xi in X], [float(v) for v in y], fit=False)
+
+
+def make_method(name: str, lower, upper, seed: int, kernel: str = "se"):
+    if name == "boa":
+        return BoaMethod(lower, upper, seed, kernel)
+    if name.startswith("optuna"):
+        return OptunaMethod(lower, upper, seed)
+    if name == "skopt":
+        return SkoptMethod(lower, upper, seed)
+    raise ValueError(f"unknown method {name!r}")
+
+
+# -- latency -----------------------------------------------------------------------------------------------
+def latency_points(problem: Problem, n: int, rep: int) -> tuple[np.ndarray, np.ndarray]:
+    """n uniformly random points of the box and their values; the same for every method."""
+    rng = np.random.default_rng([2024, problem.dim, n, rep])
+    X = to_domain(rng.uniform(-1, 1, (n, problem.dim)), problem.lower, problem.upper)
+    return X, problem.function(X)
+
+
+def next_suggestion_seconds(method_name: str, problem: Problem, X, y, seed: int, kernel: str) -> float:
+    """A fresh method holding X[:-1]; the time of telling X[-1] and asking for the next point."""
+    method = make_method(method_name, problem.lower, problem.upper, seed, kernel)
+    method.preload(X[:-1], y[:-1])
+    if method_name == "optuna-warm":
+        method.suggest()  # fills the sampler's cache of kernel parameters at n - 1 points
+        method.fail_pending()
+    if isinstance(method, BoaMethod):
+        started = time.perf_counter()
+        method.optimizer.observe(from_domain(X[-1], problem.lower, problem.upper), -float(y[-1]))
+        method.suggest()
+    elif isinstance(method, OptunaMethod):
+        started = time.perf_counter()
+        method.preload(X[-1:], y[-1:])
+        method.suggest()
+    else:
+        started = time.perf_counter()
+        method.told(X[-1], y[-1])
+        method.suggest()
+    return time.perf_counter() - started
+
+
+def repetitions(n: int, base: int) -> int:
+    return base if n <= 100 else max(2, base // 2) if n <= 200 else max(2, base // 3)
+
+
+def run_latency(problems, methods, sizes, reps: int, kernel: str, log) -> dict:
+    results: dict = {}
+    for problem in problems:
+        for method in methods:  # one untimed run first: imports, first-call costs
+            X, y = latency_points(problem, sizes[0], 99)
+            next_suggestion_seconds(method, problem, X, y, 0, kernel)
+        for n in sizes:
+            for rep in range(repetitions(n, reps)):
+                X, y = latency_points(problem, n, rep)
+                for method in methods:
+                    seconds = next_suggestion_seconds(method, problem, X, y, rep, kernel)
+                    results.setdefault((problem.name, method, n), []).append(seconds)
+            log(
+                f"latency {problem.name} n={n}: "
+                + ", ".join(f"{m} {np.median(results[(problem.name, m, n)]):.3f} s" for m in methods)
+            )
+    return results
+
+
+def latency_tables(results: dict, problems, methods, sizes) -> str:
+    parts = []
+    for problem in problems:
+        head = " | ".join(f"{m} median | {m} p90" for m in methods)
+        ratios = [m for m in methods if m != "boa"]
+        lines = [
+            f"**{problem.name}** (d = {problem.dim}), seconds from tell to the next suggestion\n",
+            f"| n | reps | {head} | " + " | ".join(f"{m} / boa (median)" for m in ratios) + " |",
+            "|---" * (2 + 2 * len(methods) + len(ratios)) + "|",
+        ]
+        for n in sizes:
+            cells, medians = [], {}
+            for m in methods:
+                t = np.array(results[(problem.name, m, n)])
+                medians[m] = float(np.median(t))
+                cells.append(f"{medians[m]:.3f} | {np.percentile(t, 90):.3f}")
+            reps = len(results[(problem.name, methods[0], n)])
+            ratio = " | ".join(f"{medians[m] / medians['boa']:.1f}x" for m in ratios)
+            lines.append(f"| {n} | {reps} | " + " | ".join(cells) + f" | {ratio} |")
+        parts.append("\n".join(lines))
+    return "\n\n".join(parts)
+
+
+# -- regret ------------------------------------------------------------------------------------------------
+def run_regret_one(method_name: str, problem: Problem, seed: int, trials: int, kernel: str) -> list[float]:
+    method = make_method(method_name, problem.lower, problem.upper, seed, kernel)
+    values = []
+    for _ in range(trials):
+        x = method.suggest()
+        value = problem(x)
+        method.told(x, value)
+        values.append(value)
+    return values
+
+
+def simple_regret(values, minimum: float) -> np.ndarray:
+    return np.minimum.accumulate(np.asarray(values, dtype=float)) - minimum
+
+
+def _regret_job(job: tuple) -> list[float]:
+    method, name, seed, count, kernel = job
+    return run_regret_one(method, PROBLEMS[name], seed, count, kernel)
+
+
+def run_jobs(function, jobs: dict, workers: int, log) -> dict:
+    """``{key: function(job)}``, in ``workers`` spawned processes (one BLAS and torch thread each) when
+    more than one; the results do not depend on timing, so they are the same either way."""
+    results: dict = {}
+    if workers <= 1:
+        for key, job in jobs.items():
+            results[key] = function(job)
+            log(f"done {key}")
+        return results
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from multiprocessing import get_context
+
+    with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=limit_threads) as pool:
+        futures = {pool.submit(function, job): key for key, job in jobs.items()}
+        for future in as_completed(futures):
+            results[futures[future]] = future.result()
+            log(f"done {futures[future]}")
+    return results
+
+
+def run_regret(problems, methods, seeds, kernel: str, log, trials: dict | None = None, workers: int = 1):
+    jobs = {}
+    # The longest runs first, so that two workers finish together.
+    for problem in sorted(problems, key=lambda p: -(trials or {}).get(p.name, p.trials) * p.dim):
+        count = (trials or {}).get(problem.name, problem.trials)
+        for method in sorted(methods, key=lambda m: m == "boa"):
+            for seed in seeds:
+                jobs[(problem.name, method, seed)] = (method, problem.name, seed, count, kernel)
+    results = run_jobs(_regret_job, jobs, workers, log)
+    for problem in problems:
+        for method in methods:
+            finals = [simple_regret(results[(problem.name, method, s)], problem.minimum)[-1] for s in seeds]
+            log(f"regret {problem.name} {method}: median final {np.median(finals):.4g}")
+    return results
+
+
+def regret_tables(results: dict, problems, methods, seeds) -> str:
+    lines = []
+    for problem in problems:
+        count = len(results[(problem.name, methods[0], seeds[0])])
+        at = [t for t in REGRET_AT if t <= count] + ([count] if count not in REGRET_AT else [])
+        lines += [
+            f"**{problem.name}** (d = {problem.dim}, minimum {problem.minimum:.6g}), simple regret: median "
+            f"[25th-75th percentile] over {len(seeds)} seeds\n",
+            "| method | " + " | ".join(f"trial {t}" for t in at) + " |",
+            "|---" * (1 + len(at)) + "|",
+        ]
+        for method in methods:
+            r = np.array([simple_regret(results[(problem.name, method, s)], problem.minimum) for s in seeds])
+            cells = []
+            for t in at:
+                q = np.percentile(r[:, t - 1], [25, 50, 75])
+                cells.append(f"{q[1]:.3g} [{q[0]:.3g}-{q[2]:.3g}]")
+            lines.append(f"| {method} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines).rstrip()
+
+
+def write_regret_csv(results: dict, problems, methods, seeds, folder: Path) -> list[Path]:
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for problem in problems:
+        path = folder / f"regret_{problem.name}.csv"
+        with open(path, "w", newline="") as out:
+            writer = csv.writer(out)
+            writer.writerow(["method", "seed", "trial", "value", "regret"])
+            for method in methods:
+                for seed in seeds:
+                    values = results[(problem.name, method, seed)]
+                    for t, (v, r) in enumerate(
+                        zip(values, simple_regret(values, problem.minimum), strict=True), 1
+                    ):
+                        writer.writerow([method, seed, t, f"{v:.10g}", f"{r:.6g}"])
+        paths.append(path)
+    return paths
+
+
+# -- tasks -------------------------------------------------------------------------------------------------
+def run_task_peer(task_name: str, episodes: int, seed: int, method_name: str) -> list[float]:
+    """A peer (or this project's BOA through the same wrapper) on a task: theta in [-1, 1]^d, the return
+    maximized as a black box; the episodes as ``bench/demo.run_in_process`` runs them for that seed."""
+    from mboa.client.policies import Policy
+    from mboa.client.worker import run_episode
+    from mboa.sims import get_task
+
+    task = get_task(task_name)
+    spec = task.preset(name=f"{task_name}-{method_name}-{seed}", algorithm="boa", seed=seed)
+    d = spec.n_params
+    method = make_method(method_name, -np.ones(d), np.ones(d), seed)
+    policy, env = Policy(spec.policy), task.make_env()
+    rng = np.random.default_rng([seed, 7])
+    returns = []
+    for _ in range(episodes):
+        theta = np.clip(method.suggest(), -1.0, 1.0)
+        ret, _ = run_episode(env, policy, theta, rng, spec.model.horizon)
+        method.told(theta, -float(ret))
+        returns.append(float(ret))
+    return returns
+
+
+def _task_job(job: tuple) -> list[float]:
+    task, method, seed, episodes = job
+    if method in ("mboa", "boa"):
+        from mboa.bench.demo import run_in_process
+
+        return run_in_process(task, episodes, seed, method).returns
+    return run_task_peer(task, episodes, seed, method)
+
+
+def run_tasks(task_names, methods, seeds, episodes: dict, log, workers: int = 1) -> dict:
+    jobs = {
+        (task, method, seed): (task, method, seed, episodes[task])
+        for task in task_names
+        for method in methods
+        for seed in seeds
+    }
+    results = run_jobs(_task_job, jobs, workers, log)
+    for task in task_names:
+        for method in methods:
+            bests = [max(results[(task, method, s)]) for s in seeds]
+            log(f"task {task} {method}: mean best {np.mean(bests):.1f}")
+    return results
+
+
+def mean_ci(values) -> tuple[float, float]:
+    """The mean and the half-width of its 95% t interval."""
+    from scipy.stats import t
+
+    values = np.asarray(values, dtype=float)
+    if len(values) < 2:
+        return float(values.mean()), float("nan")
+    half = t.ppf(0.975, len(values) - 1) * values.std(ddof=1) / np.sqrt(len(values))
+    return float(values.mean()), float(half)
+
+
+def task_tables(results: dict, task_names, methods, seeds, episodes: dict) -> str:
+    lines = []
+    for task in task_names:
+        count = episodes[task]
+        at = sorted({t for t in (1, 5, 10, 15, 20, 30, 40, 50) if t <= count} | {count})
+        lines += [
+            f"**{task}**, best-so-far return: mean +- 95% CI half-width over {len(seeds)} seeds\n",
+            "| method | " + " | ".join(f"episode {t}" for t in at) + " |",
+            "|---" * (1 + len(at)) + "|",
+        ]
+        for method in methods:
+            best = np.array([np.maximum.accumulate(results[(task, method, s)]) for s in seeds])
+            cells = []
+            for t in at:
+                mean, half = mean_ci(best[:, t - 1])
+                cells.append(f"{mean:.1f} +- {half:.1f}")
+            lines.append(f"| {method} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines).rstrip()
+
+
+def write_task_csv(results: dict, task_names, methods, seeds, folder: Path) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "tasks.csv"
+    with open(path, "w", newline="") as out:
+        writer = csv.writer(out)
+        writer.writerow(["task", "method", "seed", "episode", "return"])
+        for task in task_names:
+            for method in methods:
+                for seed in seeds:
+                    for k, ret in enumerate(results[(task, method, seed)], 1):
+                        writer.writerow([task, method, seed, k, f"{ret:.6g}"])
+    return path
+
+
+# -- the run -----------------------------------------------------------------------------------------------
+def limit_threads():
+    """One thread for BLAS (threadpoolctl, for the libraries numpy already loaded) and for PyTorch."""
+    from threadpoolctl import threadpool_limits
+
+    limiter = threadpool_limits(limits=1)
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+        torch.set_num_interop_threads(1)
+    except (ImportError, RuntimeError):
+        pass
+    return limiter
+
+
+def versions() -> str:
+    import scipy
+
+    from mboa import __version__
+
+    parts = [f"Python {platform.python_version()}", f"numpy {np.__version__}", f"scipy {scipy.__version__}"]
+    for module, label in (
+        ("optuna", "optuna"),
+        ("torch", "torch"),
+        ("skopt", "scikit-optimize"),
+        ("sklearn", "scikit-learn"),
+    ):
+        try:
+            parts.append(f"{label} {__import__(module).__version__}")
+        except ImportError:
+            parts.append(f"{label} not installed")
+    return f"mboa {__version__}; " + ", ".join(parts)
+
+
+def git_state() -> str:
+    import mboa
+
+    here = Path(mboa.__file__).resolve().parent.parent  # the checkout the optimizer was imported from
+
+    def git(*args: str) -> str:
+        try:
+            return subprocess.run(
+                ["git", *args], cwd=here, capture_output=True, text=True, check=False
+            ).stdout.strip()
+        except OSError:
+            return ""
+
+    commit = git("rev-parse", "--short", "HEAD") or "unknown"
+    dirty = git("status", "--short", "--", "service", "client", "sims")
+    if dirty:
+        return f"commit {commit}, with uncommitted changes in: " + ", ".join(
+            line[3:] for line in dirty.splitlines()
+        )
+    return f"commit {commit} (service/, client/, sims/ clean)"
+
+
+def load() -> str:
+    return "/".join(f"{v:.2f}" for v in os.getloadavg())
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__.splitlines()[0] + " " + __doc__.splitlines()[1],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--part", choices=("latency", "regret", "tasks", "all"), default="all")
+    parser.add_argument("--functions", default=",".join(PROBLEMS), help="test functions (latency, regret)")
+    parser.add_argument("--methods", default=None, help="subset of the methods of each part")
+    parser.add_argument("--sizes", default=",".join(map(str, SIZES)), help="latency: told points n")
+    parser.add_argument(
+        "--reps", type=int, default=5, help="latency repetitions at n <= 100 (half at 200, a third at 400)"
+    )
+    parser.add_argument("--seeds", type=int, default=10, help="regret: seeds 0..N-1")
+    parser.add_argument(
+        "--trials", default=None, help="regret: trials per function, e.g. branin=60,levy8=100"
+    )
+    parser.add_argument("--task-seeds", type=int, default=5, help="tasks: seeds 0..N-1")
+    parser.add_argument("--episodes", default="cartpole=30,mountain_car=30", help="tasks: episodes per task")
+    parser.add_argument("--boa-kernel", choices=("se", "se_ard"), default="se", help="BOA's GP kernel")
+    parser.add_argument(
+        "--jobs", type=int, default=1, help="processes for the regret and task runs (latency: always one)"
+    )
+    parser.add_argument("--write", default=None, help="write the tables to this Markdown file")
+    parser.add_argument("--csv-dir", default=None, help="per-trial CSVs (default: <write without .md>/)")
+    args = parser.parse_args(argv)
+
+    limiter = limit_threads()  # noqa: F841 (kept for the whole run)
+    problems = [PROBLEMS[name] for name in args.functions.split(",")]
+    parts = ("latency", "regret", "tasks") if args.part == "all" else (args.part,)
+    chosen = None if args.methods is None else args.methods.split(",")
+    csv_dir = Path(args.csv_dir) if args.csv_dir else Path(args.write).with_suffix("") if args.write else None
+    load_before, started = load(), time.monotonic()
+    from threadpoolctl import threadpool_info
+
+    blas = ", ".join(f"{i['internal_api']} {i['num_threads']}" for i in threadpool_info())
+
+    def log(text: str) -> None:
+        print(f"[{time.monotonic() - started:6.0f} s, load {load()}] {text}", flush=True)
+
+    sections = []
+    if "latency" in parts:
+        methods = [m for m in LATENCY_METHODS if chosen is None or m in chosen]
+        sizes = [int(s) for s in args.sizes.split(",")]
+        t0 = time.monotonic()
+        results = run_latency(problems, methods, sizes, args.reps, args.boa_kernel, log)
+        sections.append(
+            "## Ask latency\n\nFresh optimizer per repetition holding n - 1 random points of the box (the same "
+            "points for every method; repetition r uses its own points), then timed: tell the n-th point and "
+            "ask for the next suggestion. `optuna-warm`: the same with Optuna's cache of the previous fit's "
+            "kernel parameters filled by an untimed ask at n - 1 points. Median and 90th percentile over the "
+            f"repetitions; part wall time {time.monotonic() - t0:.0f} s.\n\n"
+            + latency_tables(results, problems, methods, sizes)
+            + "\n\n"
+            + latency_verdict(results, problems, sizes)
+        )
+        print(sections[-1], flush=True)
+    if "regret" in parts:
+        methods = [m for m in METHODS if chosen is None or m in chosen]
+        seeds = list(range(args.seeds))
+        trials = dict(kv.split("=") for kv in args.trials.split(",")) if args.trials else {}
+        trials = {k: int(v) for k, v in trials.items()}
+        t0 = time.monotonic()
+        results = run_regret(problems, methods, seeds, args.boa_kernel, log, trials, args.jobs)
+        note = ""
+        if csv_dir is not None:
+            paths = write_regret_csv(results, problems, methods, seeds, csv_dir)
+            note = " Per-trial values and regrets: " + ", ".join(f"`{p}`" for p in paths) + "."
+        sections.append(
+            "## Simple regret per trial\n\nRegret = best value so far - the true minimum (the same as the true "
+            "maximum of -f minus this project's best so far). Seeds "
+            f"{seeds[0]}-{seeds[-1]}; initial designs: BOA 1 random theta (StudySpec default), Optuna "
+            "GPSampler 10 random trials (n_startup_trials default), scikit-optimize 10 random points "
+            f"(n_initial_points default); {args.jobs} process(es), part wall time "
+            f"{time.monotonic() - t0:.0f} s.{note}\n\n"
+            + regret_tables(results, problems, methods, seeds)
+            + "\n\n"
+            + regret_verdict(results, problems, seeds, methods)
+        )
+        print(sections[-1], flush=True)
+    if "tasks" in parts:
+        methods = [m for m in TASK_METHODS if chosen is None or m in chosen]
+        seeds = list(range(args.task_seeds))
+        episodes = {k: int(v) for k, v in (kv.split("=") for kv in args.episodes.split(","))}
+        task_names = list(episodes)
+        t0 = time.monotonic()
+        results = run_tasks(task_names, methods, seeds, episodes, log, args.jobs)
+        note = ""
+        if csv_dir is not None:
+            note = f" Per-episode returns: `{write_task_csv(results, task_names, methods, seeds, csv_dir)}`."
+        sections.append(
+            "## Tasks: the episode return as a black box\n\nMBOA and BOA: the task's preset in-process "
+            "(`bench/demo.run_in_process`, as `bench/task_returns.py`); Optuna and scikit-optimize: theta "
+            "in the preset's box [-1, 1]^d, the return maximized as a black box, the same policy, "
+            "environment, horizon and episode random numbers (`np.random.default_rng([seed, 7])`) per seed. "
+            f"Seeds {seeds[0]}-{seeds[-1]}; {args.jobs} process(es), part wall time "
+            f"{time.monotonic() - t0:.0f} s.{note}\n\n"
+            + task_tables(results, task_names, methods, seeds, episodes)
+        )
+        print(sections[-1], flush=True)
+
+    context = (
+        f"Machine: {platform.machine()}, {os.cpu_count()} cores, shared; load average (1/5/15 min) "
+        f"{load_before} at the start and {load()} at the end; wall time {time.monotonic() - started:.0f} s. "
+        f"One thread each: OPENBLAS/OMP/MKL_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}/"
+        f"{os.environ.get('OMP_NUM_THREADS')}/{os.environ.get('MKL_NUM_THREADS')}, threadpoolctl limit 1 "
+        f"(loaded: {blas}), torch.set_num_threads(1).\nVersions: {versions()}.\nCode: {git_state()}. "
+        f"BOA's GP kernel: {args.boa_kernel}."
+    )
+    print(context)
+    if args.write:
+        from mboa.bench.results import write_result
+
+        title = "This project's BOA and MBOA against Optuna's GPSampler and scikit-optimize"
+        write_result(args.write, title, "mboa.bench.peers", argv, context, *sections)
+    return 0
+
+
+def latency_verdict(results: dict, problems, sizes) -> str:
+    lines = [
+        "Target: BOA at least 2x faster than Optuna's GPSampler at every n, at least 5x at n <= 100 "
+        "(medians)."
+    ]
+    for label in ("optuna", "optuna-warm"):
+        if not any(k[1] == label for k in results):
+            continue
+        misses = []
+        for problem in problems:
+            for n in sizes:
+                ratio = np.median(results[(problem.name, label, n)]) / np.median(
+                    results[(problem.name, "boa", n)]
+                )
+                if ratio < (5 if n <= 100 else 2):
+                    misses.append(f"{problem.name} n={n} ({ratio:.1f}x)")
+        lines.append(
+            f"- against `{label}`: "
+            + ("met everywhere." if not misses else "missed at " + ", ".join(misses) + ".")
+        )
+    return "\n".join(lines)
+
+
+def regret_verdict(results: dict, problems, seeds, methods) -> str:
+    if "boa" not in methods or "optuna" not in methods or not any(p.name == "hartmann6" for p in problems):
+        return ""
+    problem = PROBLEMS["hartmann6"]
+    count = len(results[("hartmann6", "boa", seeds[0])])
+    t = min(60, count)
+    med = {
+        m: float(
+            np.median([simple_regret(results[("hartmann6", m, s)], problem.minimum)[t - 1] for s in seeds])
+        )
+        for m in ("boa", "optuna")
+    }
+    verdict = "met" if med["boa"] <= med["optuna"] else "not met"
+    return (
+        f"Target: median regret after {t} trials on Hartmann-6 no worse than Optuna's: {verdict} "
+        f"(BOA {med['boa']:.4g}, Optuna {med['optuna']:.4g})."
+    )
+
+
+if __name__ == "__main__":
+    sys.exit(main())
