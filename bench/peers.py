@@ -7,9 +7,11 @@ Three parts, each selectable with ``--part``:
   random points (the same points for every method), on Branin, Hartmann-6 and Levy-8. Each repetition is a
   fresh optimizer that holds n - 1 points (untimed), then is told the n-th and asked (timed): what a worker
   sees after its tell. This project's ``Optimizer.tell`` only stores, its ask fits the GP (no warm start
-  from an earlier fit) and maximizes EI; Optuna's ``add_trial`` stores and its ``study.ask()`` runs
-  ``GPSampler.sample_relative`` (GP fit and acquisition search); scikit-optimize's ``tell`` fits the GP and
-  computes the next point, its ``ask`` hands it out. So every method is timed over tell + ask, cold. Optuna
+  from an earlier fit) and maximizes EI; Optuna's ``add_trial`` stores, and ``GPSampler.sample_relative``
+  (GP fit and acquisition search) runs at the asked trial's first ``suggest_float`` (Optuna 5 computes
+  ``Trial.relative_params`` lazily, a profile shows it), so ``study.ask()`` and the d ``suggest_float`` calls
+  are timed; scikit-optimize's ``tell`` fits the GP and computes the next point, its ``ask`` hands it out.
+  So every method is timed over tell + ask, cold. Optuna
   alone keeps a cache between asks (the kernel parameters of the previous fit start the next fit): the
   ``optuna-warm`` rows time the same ask with that cache filled by an untimed ask at n - 1 points (that
   trial is then failed, so it is not data), which is Optuna's steady state in a sequential study.
@@ -54,6 +56,30 @@ METHODS = ("boa", "optuna", "skopt")
 LATENCY_METHODS = ("boa", "optuna", "optuna-warm", "skopt")
 TASK_METHODS = ("mboa", "boa", "optuna", "skopt")
 REGRET_AT = (10, 20, 30, 40, 50, 60)
+
+
+NOTES = """## Setup
+
+- Test functions, minimized by the peers on the function's own box; this project's BOA maximizes -f of
+  the affine image of its theta in [-1, 1]^d: Branin on [-5, 10] x [0, 15] (minimum 0.397887 at three
+  points), Hartmann-6 on [0, 1]^6 (minimum -3.32237), and Levy-8 on [-10, 10]^8 (minimum 0 at
+  x = (1, ..., 1), 0.1 in each coordinate of [-1, 1]^8). Levy is a standard test function (the Virtual
+  Library of Simulation Experiments, BoTorch's test problems), smooth with a global bowl under many local
+  minima, its minimizer is neither the box's center nor a corner (Ackley's is the center of its symmetric
+  box, where a DIRECT search starts) and its range is moderate (Rosenbrock's spans 0 to about 1e6).
+- This project's BOA: every StudySpec default (the isotropic `se` kernel fitted by marginal likelihood with
+  5 restarts, log EI maximized by DIRECT with budget 400, one random initial theta).
+- Optuna: `GPSampler(seed=seed)` at its defaults (Matern-5/2 ARD kernel, log EI, 10 random startup trials,
+  `deterministic_objective=False`), in-memory storage, `direction="minimize"`; greenlet installed, so its
+  L-BFGS-B restarts run batched.
+- scikit-optimize: `Optimizer(dims, base_estimator="GP", acq_func="EI", random_state=seed)`, its other
+  defaults (Matern-5/2 ARD + white noise GP with 2 optimizer restarts, normalize_y; 10 random initial
+  points; EI maximized by L-BFGS-B from the best 5 of 10 000 random points).
+- One thread each: the BLAS variables, threadpoolctl's limit of 1 and `torch.set_num_threads(1)`; every
+  process of the run likewise.
+- The peers come from the `bench` extra, installed in a venv of their own:
+  `python3.11 -m venv /work/peers-venv && /work/peers-venv/bin/pip install -e '.[bench]'` (PyTorch from
+  the package registry with its CUDA libraries: the venv is about 5.8 GB)."""
 
 
 # -- test functions (minimization form, vectorized over the last axis) ------------------------------------
@@ -218,7 +244,7 @@ class OptunaMethod:
         self._trial = None
 
     def suggest(self) -> np.ndarray:
-        self._trial = self.study.ask()  # Trial() runs sampler.sample_relative: the GP fit and the EI search
+        self._trial = self.study.ask()  # the first suggest_float runs sample_relative: GP fit and EI search
         return np.array([self._trial.suggest_float(k, d.low, d.high) for k, d in self.distributions.items()])
 
     def told(self, x, y: float) -> None:
@@ -713,7 +739,7 @@ def main(argv: list[str] | None = None) -> int:
         from mboa.bench.results import write_result
 
         title = "This project's BOA and MBOA against Optuna's GPSampler and scikit-optimize"
-        write_result(args.write, title, "mboa.bench.peers", argv, context, *sections)
+        write_result(args.write, title, "mboa.bench.peers", argv, context, NOTES, *sections)
     return 0
 
 
