@@ -213,7 +213,7 @@ class BoaMethod:
 
     def suggest(self) -> np.ndarray:
         suggestion = self.optimizer.ask()
-        self._key = suggestion.key
+        self._key, self.info = suggestion.key, suggestion.info
         return to_domain(suggestion.theta, self.lower, self.upper)
 
     def told(self, x, y: float) -> None:
@@ -306,8 +306,9 @@ def latency_points(problem: Problem, n: int, rep: int) -> tuple[np.ndarray, np.n
     return X, problem.function(X)
 
 
-def next_suggestion_seconds(method_name: str, problem: Problem, X, y, seed: int, kernel: str) -> float:
-    """A fresh method holding X[:-1]; the time of telling X[-1] and asking for the next point."""
+def next_suggestion_seconds(method_name: str, problem: Problem, X, y, seed: int, kernel: str):
+    """A fresh method holding X[:-1]; the time of telling X[-1] and asking for the next point, and for BOA
+    the ask's AskInfo (else None)."""
     method = make_method(method_name, problem.lower, problem.upper, seed, kernel)
     method.preload(X[:-1], y[:-1])
     if method_name == "optuna-warm":
@@ -317,7 +318,10 @@ def next_suggestion_seconds(method_name: str, problem: Problem, X, y, seed: int,
         started = time.perf_counter()
         method.optimizer.observe(from_domain(X[-1], problem.lower, problem.upper), -float(y[-1]))
         method.suggest()
-    elif isinstance(method, OptunaMethod):
+        seconds = time.perf_counter() - started
+        assert method.info.source == "acquisition", method.info.source
+        return seconds, method.info
+    if isinstance(method, OptunaMethod):
         started = time.perf_counter()
         method.preload(X[-1:], y[-1:])
         method.suggest()
@@ -325,7 +329,7 @@ def next_suggestion_seconds(method_name: str, problem: Problem, X, y, seed: int,
         started = time.perf_counter()
         method.told(X[-1], y[-1])
         method.suggest()
-    return time.perf_counter() - started
+    return time.perf_counter() - started, None
 
 
 def repetitions(n: int, base: int) -> int:
@@ -342,8 +346,10 @@ def run_latency(problems, methods, sizes, reps: int, kernel: str, log) -> dict:
             for rep in range(repetitions(n, reps)):
                 X, y = latency_points(problem, n, rep)
                 for method in methods:
-                    seconds = next_suggestion_seconds(method, problem, X, y, rep, kernel)
+                    seconds, info = next_suggestion_seconds(method, problem, X, y, rep, kernel)
                     results.setdefault((problem.name, method, n), []).append(seconds)
+                    if info is not None:  # BOA's own split of its ask
+                        results.setdefault((problem.name, "boa-split", n), []).append(info.timings)
             log(
                 f"latency {problem.name} n={n}: "
                 + ", ".join(f"{m} {np.median(results[(problem.name, m, n)]):.3f} s" for m in methods)
@@ -370,6 +376,23 @@ def latency_tables(results: dict, problems, methods, sizes) -> str:
             reps = len(results[(problem.name, methods[0], n)])
             ratio = " | ".join(f"{medians[m] / medians['boa']:.1f}x" for m in ratios)
             lines.append(f"| {n} | {reps} | " + " | ".join(cells) + f" | {ratio} |")
+        parts.append("\n".join(lines))
+    if any(k[1] == "boa-split" for k in results):
+        lines = [
+            "BOA's own split of those asks (AskInfo.timings, medians in seconds): the GP fit (eq. 15, with "
+            "restarts) and the acquisition (log EI by DIRECT)\n",
+            "| n | " + " | ".join(f"{p.name} GP fit | {p.name} acquisition" for p in problems) + " |",
+            "|---" * (1 + 2 * len(problems)) + "|",
+        ]
+        for n in sizes:
+            cells = []
+            for problem in problems:
+                split = results[(problem.name, "boa-split", n)]
+                cells.append(
+                    f"{np.median([t['gp_fit'] for t in split]):.3f} | "
+                    f"{np.median([t['acquisition'] for t in split]):.3f}"
+                )
+            lines.append(f"| {n} | " + " | ".join(cells) + " |")
         parts.append("\n".join(lines))
     return "\n\n".join(parts)
 
@@ -636,7 +659,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--methods", default=None, help="subset of the methods of each part")
     parser.add_argument("--sizes", default=",".join(map(str, SIZES)), help="latency: told points n")
     parser.add_argument(
-        "--reps", type=int, default=5, help="latency repetitions at n <= 100 (half at 200, a third at 400)"
+        "--reps", type=int, default=7, help="latency repetitions at n <= 100 (half at 200, a third at 400)"
     )
     parser.add_argument("--seeds", type=int, default=10, help="regret: seeds 0..N-1")
     parser.add_argument(
