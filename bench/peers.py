@@ -52,7 +52,8 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 SIZES = (25, 50, 100, 200, 400)
-METHODS = ("boa", "optuna", "skopt")
+# boa-se_ard: this project's BOA with the ARD kernel, a supplementary row of the regret tables only.
+METHODS = ("boa", "boa-se_ard", "optuna", "skopt")
 LATENCY_METHODS = ("boa", "optuna", "optuna-warm", "skopt")
 TASK_METHODS = ("mboa", "boa", "optuna", "skopt")
 REGRET_AT = (10, 20, 30, 40, 50, 60)
@@ -291,6 +292,8 @@ class SkoptMethod:
 def make_method(name: str, lower, upper, seed: int, kernel: str = "se"):
     if name == "boa":
         return BoaMethod(lower, upper, seed, kernel)
+    if name == "boa-se_ard":
+        return BoaMethod(lower, upper, seed, "se_ard")
     if name.startswith("optuna"):
         return OptunaMethod(lower, upper, seed)
     if name == "skopt":
@@ -443,7 +446,7 @@ def run_regret(problems, methods, seeds, kernel: str, log, trials: dict | None =
     # The longest runs first, so that two workers finish together.
     for problem in sorted(problems, key=lambda p: -(trials or {}).get(p.name, p.trials) * p.dim):
         count = (trials or {}).get(problem.name, problem.trials)
-        for method in sorted(methods, key=lambda m: m == "boa"):
+        for method in sorted(methods, key=lambda m: m.startswith("boa")):
             for seed in seeds:
                 jobs[(problem.name, method, seed)] = (method, problem.name, seed, count, kernel)
     results = run_jobs(_regret_job, jobs, workers, log)
@@ -718,7 +721,8 @@ def main(argv: list[str] | None = None) -> int:
             note = " Per-trial values and regrets: " + ", ".join(f"`{p}`" for p in paths) + "."
         sections.append(
             "## Simple regret per trial\n\nRegret = best value so far - the true minimum (the same as the true "
-            "maximum of -f minus this project's best so far). Seeds "
+            "maximum of -f minus this project's best so far). `boa-se_ard` is not a default: this project's BOA "
+            "with `gp.kernel = se_ard` (one length scale per dimension, as both peers have), for comparison. Seeds "
             f"{seeds[0]}-{seeds[-1]}; initial designs: BOA 1 random theta (StudySpec default), Optuna "
             "GPSampler 10 random trials (n_startup_trials default), scikit-optimize 10 random points "
             f"(n_initial_points default); {args.jobs} process(es), part wall time "
