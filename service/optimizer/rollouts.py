@@ -6,11 +6,15 @@ following the paper's four steps: sample initial states (from the observed initi
 policy against the learned transition model until a termination rule fires or the horizon is reached,
 score the steps with the learned reward model, and average.
 
-Vectorized over a whole batch of thetas and N rollouts at once (one numpy step for all M x N
-simulated episodes). Common random numbers: every theta sees the same N initial states and the same policy
-noise, so within one ask m is a deterministic, smooth-as-possible function of theta and the differences
-between thetas are not drowned in Monte-Carlo noise. Early exit: finished episodes are dropped from the
-working arrays, and the loop stops when none is left.
+Two implementations of the same computation: ``model_mean``, the compiled kernel of rollout_kernel.py that
+the optimizer uses (one pass over all M x N simulated episodes of a batch, no Python per step), and
+``model_mean_numpy``, the numpy form it is tested against, vectorized over the whole batch (one numpy
+step for all M x N simulated episodes).
+
+Common random numbers: every theta sees the same N initial states and the same policy noise, so within one
+ask m is a deterministic, smooth-as-possible function of theta and the differences between thetas are not
+drowned in Monte-Carlo noise. Early exit: finished episodes are dropped from the
+working arrays (the kernel gives their slot to the next episode), and the loop stops when none is left.
 
 When the study declares a state space (``model.periodic``, ``model.bounds``; ``StateSpace`` in models.py),
 every state of a rollout is put into it (``StateSpace.project``: angles wrapped into [low, low + period),
@@ -28,6 +32,7 @@ import numpy as np
 from mboa.client.features import FeatureSet, LinearCombination
 from mboa.client.policies import Policy
 from mboa.service.optimizer.models import LinearModel
+from mboa.service.optimizer.rollout_kernel import RolloutKernel
 
 
 @dataclass(frozen=True)
@@ -153,6 +158,7 @@ def model_mean(
     draws: CommonRandomNumbers,
     horizon_reward: float = 0.0,
     starts: np.ndarray | None = None,
+    kernel: RolloutKernel | None = None,
 ) -> np.ndarray:
     """m(D, theta) of eq. 11 for every row of ``thetas`` (M, d); returns (M,).
 
@@ -162,14 +168,53 @@ def model_mean(
 
     A simulated episode whose state or reward stops being finite (a diverging linear model) ends there
     with no further reward.
+
+    Computed by the compiled kernel (rollout_kernel.py); ``kernel`` is the model, policy and termination
+    compiled by ``RolloutKernel.compile`` (by default the one ``compiled_kernel`` keeps with the model, so
+    that the calls of one ask compile it once).
     """
+    thetas, starts = _checked(thetas, draws, starts)
+    if kernel is None:
+        kernel = compiled_kernel(model, policy, termination)
+    M, N = thetas.shape[0], draws.n_rollouts
+    row_starts = np.tile(draws.initial_states, (M, 1)) if starts is None else np.repeat(starts, N, axis=0)
+    returns, _ = kernel.episode_returns(thetas, row_starts, draws.policy_noise, horizon_reward)
+    return returns.reshape(M, N).mean(axis=1)
+
+
+def compiled_kernel(model: LinearModel, policy: Policy, termination: Termination) -> RolloutKernel:
+    """The rollout kernel of (model, policy, termination), compiled on first use and kept with the model."""
+    cached = model.__dict__.get("_kernel")
+    if cached is not None and cached[0] is policy and cached[1] is termination:
+        return cached[2]
+    kernel = RolloutKernel.compile(model, policy, termination)
+    object.__setattr__(model, "_kernel", (policy, termination, kernel))  # a frozen dataclass's cache
+    return kernel
+
+
+def model_mean_numpy(
+    thetas: np.ndarray,
+    model: LinearModel,
+    policy: Policy,
+    termination: Termination,
+    draws: CommonRandomNumbers,
+    horizon_reward: float = 0.0,
+    starts: np.ndarray | None = None,
+) -> np.ndarray:
+    """``model_mean`` as numpy operations on the whole batch, one time step at a time: the reference the
+    compiled kernel is tested against (and the form the module docstring describes step by step)."""
+    thetas, starts = _checked(thetas, draws, starts)
+    with np.errstate(over="ignore", invalid="ignore"):
+        return _model_mean(thetas, model, policy, termination, draws, horizon_reward, starts)
+
+
+def _checked(thetas, draws, starts) -> tuple[np.ndarray, np.ndarray | None]:
     thetas = np.atleast_2d(np.asarray(thetas, dtype=float))
     if starts is not None:
         starts = np.atleast_2d(np.asarray(starts, dtype=float))
         if starts.shape != (thetas.shape[0], draws.initial_states.shape[1]):
             raise ValueError(f"starts must be {(thetas.shape[0], draws.initial_states.shape[1])}")
-    with np.errstate(over="ignore", invalid="ignore"):
-        return _model_mean(thetas, model, policy, termination, draws, horizon_reward, starts)
+    return thetas, starts
 
 
 def _model_mean(thetas, model, policy, termination, draws, horizon_reward, starts=None) -> np.ndarray:
