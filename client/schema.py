@@ -297,12 +297,25 @@ class GPSpec(_Strict):
 
 
 class AcquisitionSpec(_Strict):
-    """Expected improvement (eq. 5-6), in log form by default, maximized by DIRECT over [-1, 1]^d."""
+    """Expected improvement (eq. 5-6), in log form by default, maximized by DIRECT over [-1, 1]^d, then
+    polished locally by L-BFGS-B (service/optimizer/polish.py) unless ``polish`` is false."""
 
     kind: Literal["log_ei", "ei"] = "log_ei"
     optimizer: Literal["direct"] = "direct"
     budget: int = Field(default=400, ge=1, le=100_000)
     locally_biased: bool = False
+    polish: bool = Field(
+        default=True,
+        description="after DIRECT, polish the acquisition by L-BFGS-B from DIRECT's best 3 distinct points "
+        "inside [-1, 1]^d; the proposal is the polished point only where it is strictly better",
+    )
+    polish_budget: int | None = Field(
+        default=None,
+        ge=1,
+        le=100_000,
+        description="the most points the polish evaluates over all its starts (each gradient is d + 1 "
+        "points in one batch); default: twice budget",
+    )
 
 
 class InitialDesign(_Strict):

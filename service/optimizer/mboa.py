@@ -14,6 +14,9 @@ Each ask runs the steps of Algorithm 2, each a function of its own module:
    parts: a *base search* of 90% of the budget on the completed trials' posterior (once per data version),
    then each ask's own search, which values the base search's rectangles under its own acquisition (with
    its running trials, step 6) and divides them further for the remaining 10% (DIRECT warm-started).
+   Then a local polish (``polish_minimize``, polish.py): L-BFGS-B from DIRECT's best 3 distinct points on
+   the same acquisition, each gradient a forward difference evaluated as one batch; the polished point is
+   the proposal where it is strictly better than every DIRECT point (``acquisition.polish``, on by default).
 6. Running trials: every theta handed out and not yet told is conditioned on as a "kriging believer"
    pseudo-observation (its value set to the posterior mean), which shrinks the variance there, so parallel
    workers get different thetas; a suggestion is never equal to a running theta.
@@ -58,6 +61,7 @@ from mboa.service.optimizer.blas import one_blas_thread
 from mboa.service.optimizer.direct import direct_minimize
 from mboa.service.optimizer.gp import GPFit, GPPosterior, Hyperparameters, fit_gp, fixed_gp_fit
 from mboa.service.optimizer.models import EpisodeData, StateSpace, learn_model
+from mboa.service.optimizer.polish import polish_minimize
 from mboa.service.optimizer.rollouts import Termination, draw_common_random_numbers, model_mean
 
 # A model-based mean more than this many times the scale of the observed returns carries no information
@@ -72,6 +76,10 @@ DATA_VERSION_STREAM = 1
 # data version's base search (which spends the rest, once per data version). 0: no base search, every ask
 # searches from the whole box with the whole budget (bench/ask_burst.py compares the two).
 ACQUISITION_REFINE_FRACTION = 0.1
+# The local polish's default budget in points, as a multiple of DIRECT's (acquisition.polish_budget overrides
+# it). BOA on Hartmann-6 (60 trials, budget 400, 3 starts) needed a median of ~600 points per ask to converge;
+# 400 left the regret at 3e-3, 800 brought it to 6e-4 (5 seeds; docs/results/polish_regret.md).
+POLISH_BUDGET_FACTOR = 2
 
 
 @dataclass(frozen=True)
@@ -90,6 +98,8 @@ class AskInfo:
     memo_hits: int = (
         0  # DIRECT points whose m(D, theta) (eq. 11) an earlier ask of this data version computed
     )
+    polish_evaluations: int = 0  # points the local polish of the acquisition evaluated (polish.py)
+    polish_improved: bool | None = None  # whether the polish beat DIRECT's best (None: no polish)
     timings: dict[str, float] = field(default_factory=dict)
     seconds: float = 0.0
     requeued_from: int | None = None
@@ -613,7 +623,23 @@ class Optimizer:
                 acquisition_spec.budget,
                 locally_biased=acquisition_spec.locally_biased,
             )
-        theta, value = self._best_not_running(result.points, result.values, running, rng)
+        candidates, values = result.points, result.values
+        polished = None
+        if acquisition_spec.polish:
+            # The local polish (polish.py): L-BFGS-B from DIRECT's best distinct points on the same
+            # acquisition (its model means memoized). Its best point joins DIRECT's after them, so it is the
+            # proposal only where it is strictly better, and never a running theta.
+            polished = polish_minimize(
+                minus_acquisition(posterior, counted=False),
+                bounds,
+                result.points,
+                result.values,
+                self._polish_budget(),
+            )
+            if polished.improved:
+                candidates = np.vstack([result.points, polished.x[None]])
+                values = np.append(result.values, polished.fun)
+        theta, value = self._best_not_running(candidates, values, running, rng)
         m_theta = None if memo is None else memo(theta[None])[0]
         if memo is not None:
             timings["model_rollouts"] += memo.seconds - rollout_seconds
@@ -638,9 +664,18 @@ class Optimizer:
             acquisition=float(-value),
             n_evaluations=counts["points"],
             memo_hits=counts["hits"],
+            polish_evaluations=0 if polished is None else polished.n_evaluations,
+            polish_improved=None if polished is None else polished.improved,
             timings=timings,
         )
         return theta, info
+
+    def _polish_budget(self) -> int:
+        """The most points the local polish of the acquisition evaluates: ``acquisition.polish_budget``, by
+        default twice DIRECT's budget (POLISH_BUDGET_FACTOR), and never fewer than one gradient (d + 1)."""
+        spec = self.spec.acquisition
+        budget = spec.polish_budget if spec.polish_budget is not None else POLISH_BUDGET_FACTOR * spec.budget
+        return max(budget, self.d + 1)
 
     def _budget_split(self) -> tuple[int, int]:
         """(base, refine): DIRECT points of a data version's base search and of each ask's own search.
@@ -748,7 +783,12 @@ class Optimizer:
     def _best_not_running(
         self, points: np.ndarray, values: np.ndarray, running: np.ndarray, rng: np.random.Generator
     ) -> tuple[np.ndarray, float]:
-        """The best evaluated point that is not a running theta (so parallel workers never share one)."""
+        """The best evaluated point that is not a running theta (so parallel workers never share one).
+
+        ``points`` are DIRECT's, then the polished point when the polish improved on DIRECT: ties go to the
+        earlier point (a stable sort), so a theta DIRECT evaluated, a completed one included, is proposed
+        only where no polished point is strictly better.
+        """
         order = np.argsort(values, kind="stable")
         if not len(running):
             return points[order[0]].copy(), float(values[order[0]])
