@@ -19,6 +19,9 @@ RUN useradd --create-home --uid 10001 mboa && mkdir /data && chown mboa /data \
     && mkdir -p /home/mboa/.local/state && chown -R mboa /home/mboa/.local
 USER mboa
 WORKDIR /home/mboa
+# The compiled rollout kernel of the model rollouts, built once here instead of in the first MBOA ask.
+ENV NUMBA_CACHE_DIR=/home/mboa/.cache/numba
+RUN python -c "from mboa.service.optimizer.rollout_kernel import warm_up; warm_up()"
 EXPOSE 8080
 ENTRYPOINT ["mboa"]
 # Serving 0.0.0.0 needs a token file (MBOA_TOKEN_FILE, or --token-file), or an explicit --insecure-no-auth.

@@ -39,6 +39,14 @@ for _variable in BLAS_THREAD_VARIABLES:
 threadpool_limits(1)
 
 
+def pytest_sessionstart(session) -> None:
+    """Compile the rollout kernel into numba's cache once, before any test: otherwise the first servers
+    and compute processes to run an MBOA ask would each compile it at the same time (seconds each)."""
+    from mboa.service.optimizer.rollout_kernel import warm_up
+
+    warm_up()
+
+
 def run_studies(runs: Sequence[tuple]) -> list:
     """``mboa.bench.demo.run_in_process(*args)`` for every ``args`` of ``runs``, two at a time in spawned
     processes: the suite runs one test at a time, so the second core is otherwise idle. In the order of

@@ -33,7 +33,8 @@ from mboa.client.schema import (
 from mboa.client.worker import run_episode
 from mboa.service.optimizer.mboa import Optimizer
 from mboa.service.optimizer.models import EpisodeData, LinearModel, StateSpace, learn_model, wrap
-from mboa.service.optimizer.rollouts import CommonRandomNumbers, Termination, model_mean
+from mboa.service.optimizer.rollouts import CommonRandomNumbers, Termination, model_mean_numpy
+from mboa.service.optimizer.rollouts import model_mean as kernel_model_mean
 from mboa.sims import mountain_car
 from tests.conftest import ROOT
 
@@ -72,6 +73,14 @@ def rotation_model_spec(**changes) -> ModelSpec:
         ridge=0.0,
         **{"periodic": [{"dimension": 0, "period": TWO_PI}], **changes},
     )
+
+
+def model_mean(*args, **kwargs) -> np.ndarray:
+    """Both implementations of eq. 11: the numpy one, whose every step a RecordingTermination sees, and the
+    compiled kernel the optimizer uses, which must agree with it."""
+    reference = model_mean_numpy(*args, **kwargs)
+    np.testing.assert_allclose(kernel_model_mean(*args, **kwargs), reference, rtol=1e-9, atol=1e-9)
+    return reference
 
 
 class RecordingTermination(Termination):

@@ -473,12 +473,12 @@ class RolloutKernel:
             space_arrays = (no_int, no_float, no_float, no_int, no_float, no_float, no_stops, no_stops)
         else:
             space_arrays = (
-                np.asarray(space.periodic_dimensions, dtype=np.int64),
-                np.asarray(space.periodic_low, dtype=float),
-                np.asarray(space.periods, dtype=float),
-                np.asarray(space.bounded_dimensions, dtype=np.int64),
-                np.asarray(space.low, dtype=float),
-                np.asarray(space.high, dtype=float),
+                np.ascontiguousarray(space.periodic_dimensions, dtype=np.int64),
+                np.ascontiguousarray(space.periodic_low, dtype=float),
+                np.ascontiguousarray(space.periods, dtype=float),
+                np.ascontiguousarray(space.bounded_dimensions, dtype=np.int64),
+                np.ascontiguousarray(space.low, dtype=float),
+                np.ascontiguousarray(space.high, dtype=float),
                 np.ascontiguousarray(space.stop_at_low, dtype=float),
                 np.ascontiguousarray(space.stop_at_high, dtype=float),
             )
@@ -504,9 +504,9 @@ class RolloutKernel:
                 program.outputs,
             ),
             rules=(
-                np.asarray(termination.above, dtype=float).reshape(n_rules),
-                np.asarray(termination.below, dtype=float).reshape(n_rules),
-                np.asarray(termination.rewards, dtype=float).reshape(n_rules),
+                np.ascontiguousarray(termination.above, dtype=float).reshape(n_rules),
+                np.ascontiguousarray(termination.below, dtype=float).reshape(n_rules),
+                np.ascontiguousarray(termination.rewards, dtype=float).reshape(n_rules),
                 with_rule_rewards,
             ),
             space=space_arrays,
@@ -539,3 +539,35 @@ class RolloutKernel:
             int(slots),
         )
         return returns, int(steps)
+
+
+def warm_up() -> None:
+    """Compile the kernel (or load it from numba's cache) now, on a one-step problem, rather than in the
+    first ask: the Dockerfile and the test suite call it."""
+    from mboa.client.policies import Policy
+    from mboa.client.schema import REWARD_SOURCES, TERMINATION_SOURCES, TRANSITION_SOURCES, PolicySpec
+    from mboa.service.optimizer.models import LinearModel
+    from mboa.service.optimizer.rollouts import Termination
+
+    policy = Policy(
+        PolicySpec(
+            family="linear_gaussian",
+            observation_size=1,
+            features=["s[0]"],
+            action_low=[-1.0],
+            action_high=[1.0],
+        )
+    )
+    model = LinearModel(
+        FeatureSet(["s[0]", "a[0]"], 1, 1, TRANSITION_SOURCES),
+        FeatureSet(["1"], 1, 1, REWARD_SOURCES),
+        np.zeros((1, 2)),
+        np.ones(1),
+        np.zeros(1),
+        0.0,
+        0,
+    )
+    termination = Termination.from_rules(FeatureSet([], 1, 1, TERMINATION_SOURCES), [])
+    RolloutKernel.compile(model, policy, termination).episode_returns(
+        np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1, 1)), 0.0
+    )

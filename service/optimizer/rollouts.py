@@ -26,13 +26,16 @@ declared box. Without one, the rollouts are exactly those above (bit for bit).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from mboa.client.features import FeatureSet, LinearCombination
 from mboa.client.policies import Policy
 from mboa.service.optimizer.models import LinearModel
-from mboa.service.optimizer.rollout_kernel import RolloutKernel
+
+if TYPE_CHECKING:
+    from mboa.service.optimizer.rollout_kernel import RolloutKernel
 
 
 @dataclass(frozen=True)
@@ -187,6 +190,8 @@ def compiled_kernel(model: LinearModel, policy: Policy, termination: Termination
     cached = model.__dict__.get("_kernel")
     if cached is not None and cached[0] is policy and cached[1] is termination:
         return cached[2]
+    from mboa.service.optimizer.rollout_kernel import RolloutKernel  # numba is imported on first use only
+
     kernel = RolloutKernel.compile(model, policy, termination)
     object.__setattr__(model, "_kernel", (policy, termination, kernel))  # a frozen dataclass's cache
     return kernel
