@@ -69,7 +69,8 @@ NOTES = """## Setup
   minima, its minimizer is neither the box's center nor a corner (Ackley's is the center of its symmetric
   box, where a DIRECT search starts) and its range is moderate (Rosenbrock's spans 0 to about 1e6).
 - This project's BOA: every StudySpec default (the isotropic `se` kernel fitted by marginal likelihood with
-  5 restarts, log EI maximized by DIRECT with budget 400, one random initial theta).
+  5 restarts, log EI maximized by DIRECT with budget 400 and the optimizer's default acquisition polish,
+  one random initial theta).
 - Optuna: `GPSampler(seed=seed)` at its defaults (Matern-5/2 ARD kernel, log EI, 10 random startup trials,
   `deterministic_objective=False`), in-memory storage, `direction="minimize"`; greenlet installed, so its
   L-BFGS-B restarts run batched.
@@ -352,7 +353,9 @@ def run_latency(problems, methods, sizes, reps: int, kernel: str, log) -> dict:
                     seconds, info = next_suggestion_seconds(method, problem, X, y, rep, kernel)
                     results.setdefault((problem.name, method, n), []).append(seconds)
                     if info is not None:  # BOA's own split of its ask
-                        results.setdefault((problem.name, "boa-split", n), []).append(info.timings)
+                        evaluations = info.n_evaluations + getattr(info, "polish_evaluations", 0)
+                        split = {**info.timings, "evaluations": evaluations}
+                        results.setdefault((problem.name, "boa-split", n), []).append(split)
             log(
                 f"latency {problem.name} n={n}: "
                 + ", ".join(f"{m} {np.median(results[(problem.name, m, n)]):.3f} s" for m in methods)
@@ -382,10 +385,13 @@ def latency_tables(results: dict, problems, methods, sizes) -> str:
         parts.append("\n".join(lines))
     if any(k[1] == "boa-split" for k in results):
         lines = [
-            "BOA's own split of those asks (AskInfo.timings, medians in seconds): the GP fit (eq. 15, with "
-            "restarts) and the acquisition (log EI by DIRECT)\n",
-            "| n | " + " | ".join(f"{p.name} GP fit | {p.name} acquisition" for p in problems) + " |",
-            "|---" * (1 + 2 * len(problems)) + "|",
+            "BOA's own split of those asks (AskInfo, medians): the GP fit (eq. 15, with restarts) and the "
+            "acquisition (log EI: the DIRECT search and, where the optimizer has one, its local polish) in "
+            "seconds, and the acquisition's evaluations (DIRECT's and the polish's points)\n",
+            "| n | "
+            + " | ".join(f"{p.name} GP fit | {p.name} acquisition | {p.name} evaluations" for p in problems)
+            + " |",
+            "|---" * (1 + 3 * len(problems)) + "|",
         ]
         for n in sizes:
             cells = []
@@ -393,7 +399,8 @@ def latency_tables(results: dict, problems, methods, sizes) -> str:
                 split = results[(problem.name, "boa-split", n)]
                 cells.append(
                     f"{np.median([t['gp_fit'] for t in split]):.3f} | "
-                    f"{np.median([t['acquisition'] for t in split]):.3f}"
+                    f"{np.median([t['acquisition'] for t in split]):.3f} | "
+                    f"{np.median([t['evaluations'] for t in split]):.0f}"
                 )
             lines.append(f"| {n} | " + " | ".join(cells) + " |")
         parts.append("\n".join(lines))
