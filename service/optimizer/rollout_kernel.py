@@ -176,7 +176,7 @@ def _floor_mod(value, period):  # pragma: no cover - compiled
 # inner loops are plain arithmetic on contiguous rows. Arrays of shape (quantity, slot).
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always")
 def _terms_into(terms, scales, first, last, now, action, reached, n, values):  # pragma: no cover - compiled
     """values[j, :n] = function(scale * source[index]) for the table's terms first..last-1."""
     for j in range(first, last):
@@ -202,7 +202,7 @@ def _terms_into(terms, scales, first, last, now, action, reached, n, values):  #
                 row[b] = np.cos(row[b] * scale)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always")
 def _feature_into(features, f, term_values, n, row):  # pragma: no cover - compiled
     """row[:n] = feature f of the table: 1, t, |t|, t * t' or t * t' * t''."""
     kind, first, second, third = features[f, 0], features[f, 1], features[f, 2], features[f, 3]
@@ -223,7 +223,7 @@ def _feature_into(features, f, term_values, n, row):  # pragma: no cover - compi
             row[b] = term_values[first, b] * term_values[second, b] * term_values[third, b]
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always")
 def _add_scaled(out, weight, values, n):  # pragma: no cover - compiled
     """out[:n] += weight * values[:n]"""
     if weight != 0.0:
@@ -258,7 +258,7 @@ def _stage(stage, program, now, action, reached, n, term_values, feature_row, ou
             _add_scaled(out[k], weights[f, k], feature_row, n)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always")
 def _project(states, n, space, stopped):  # pragma: no cover - compiled
     """StateSpace.project of states[:, :n] in place: wrap the angles, clip the limits, apply the stops."""
     periodic, periodic_low, periods, bounded, low, high, stop_at_low, stop_at_high = space
