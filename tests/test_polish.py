@@ -342,10 +342,11 @@ def repeated_completed_thetas(polish: bool, n: int) -> list:
 
 def test_with_the_polish_a_completed_theta_is_proposed_again_only_where_the_acquisition_prefers_it():
     """Without the polish every proposal is a centre of DIRECT's ternary grid, and the grid gives the same
-    centres again (29 of 150 proposals here with the polish off, 7 with budget 400). With the polish, a
-    proposal repeats a completed theta only where the polished acquisition's maximum lies on the box's
-    boundary, exactly representable (early in the study, a corner), so that the polished point itself is
-    that theta: never an interior point, and never a DIRECT centre the polish could not improve on."""
+    centres again: 20 of these 120 proposals with the polish off (measured, not asserted). With the polish,
+    a proposal repeats a completed theta only where the polished acquisition's maximum lies on the box's
+    boundary, which is exactly representable, so the polished point is that theta (here once: the 5th ask
+    goes to the corner (-1, 1) as the 4th did): never an interior point, never a DIRECT centre the polish
+    could not improve on."""
     repeats = repeated_completed_thetas(True, 120)
     assert len(repeats) <= 2
     for s in repeats:
