@@ -181,108 +181,113 @@ def _terms_into(terms, scales, first, last, now, action, reached, n, values):  #
     """values[j, :n] = function(scale * source[index]) for the table's terms first..last-1."""
     for j in range(first, last):
         source, index, function, scale = terms[j, 0], terms[j, 1], terms[j, 2], scales[j]
-        row = values[j]
         if source == 0:
             for b in range(n):
-                row[b] = now[index, b]
+                values[j, b] = now[index, b]
         elif source == 1:
             for b in range(n):
-                row[b] = action[index, b]
+                values[j, b] = action[index, b]
         elif source == 2:
             for b in range(n):
-                row[b] = reached[index, b]
+                values[j, b] = reached[index, b]
         else:
             for b in range(n):
-                row[b] = reached[index, b] - now[index, b]
+                values[j, b] = reached[index, b] - now[index, b]
         if function == 1:
             for b in range(n):
-                row[b] = np.sin(row[b] * scale)
+                values[j, b] = np.sin(values[j, b] * scale)
         elif function == 2:
             for b in range(n):
-                row[b] = np.cos(row[b] * scale)
+                values[j, b] = np.cos(values[j, b] * scale)
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _feature_into(features, f, term_values, n, row):  # pragma: no cover - compiled
-    """row[:n] = feature f of the table: 1, t, |t|, t * t' or t * t' * t''."""
+def _feature_into(features, f, term_values, n, out, row):  # pragma: no cover - compiled
+    """out[row, :n] = feature f of the table: 1, t, |t|, t * t' or t * t' * t''."""
     kind, first, second, third = features[f, 0], features[f, 1], features[f, 2], features[f, 3]
     if kind == 0:
         for b in range(n):
-            row[b] = 1.0
+            out[row, b] = 1.0
     elif kind == 1:
         for b in range(n):
-            row[b] = term_values[first, b]
+            out[row, b] = term_values[first, b]
     elif kind == 2:
         for b in range(n):
-            row[b] = abs(term_values[first, b])
+            out[row, b] = abs(term_values[first, b])
     elif third < 0:
         for b in range(n):
-            row[b] = term_values[first, b] * term_values[second, b]
+            out[row, b] = term_values[first, b] * term_values[second, b]
     else:
         for b in range(n):
-            row[b] = term_values[first, b] * term_values[second, b] * term_values[third, b]
+            out[row, b] = term_values[first, b] * term_values[second, b] * term_values[third, b]
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _add_scaled(out, weight, values, n):  # pragma: no cover - compiled
-    """out[:n] += weight * values[:n]"""
+def _add_scaled(out, stage, k, weight, values, row, n):  # pragma: no cover - compiled
+    """out[stage, k, :n] += weight * values[row, :n]"""
     if weight != 0.0:
         for b in range(n):
-            out[b] += weight * values[b]
+            out[stage, k, b] += weight * values[row, b]
 
 
-@numba.njit(cache=True, nogil=True)
-def _stage(stage, program, now, action, reached, n, term_values, feature_row, out):  # pragma: no cover
-    """out[k, :n] = the stage's linear combination k (see StepProgram) of s = now, a = action, s' = reached."""
-    terms, scales, features, weights, term_start, feature_start, linear, uses, outputs = program
+# Only arrays and indices are passed below, never tuples or slices: numba reference-counts each tuple
+# member and each view it creates, and at every step of a nearly empty block that cost more than the work.
+@numba.njit(cache=True, nogil=True, inline="always")
+def _stage(
+    stage, terms, scales, features, weights, term_start, feature_start, linear, uses, outputs,
+    now, action, reached, n, term_values, feature_values, out,
+):  # fmt: skip  # pragma: no cover - compiled
+    """out[stage, k, :n] = the stage's linear combination k (StepProgram) of s = now, a = action, s' = reached."""
     state_size, action_size = now.shape[0], action.shape[0]
     last_row = linear.shape[1] - 1
     for k in range(outputs[stage]):
-        row = out[k]
         constant = linear[stage, last_row, k]
         for b in range(n):
-            row[b] = constant
+            out[stage, k, b] = constant
         if uses[stage, 0]:
             for i in range(state_size):
-                _add_scaled(row, linear[stage, i, k], now[i], n)
+                _add_scaled(out, stage, k, linear[stage, i, k], now, i, n)
         if uses[stage, 1]:
             for i in range(action_size):
-                _add_scaled(row, linear[stage, state_size + i, k], action[i], n)
+                _add_scaled(out, stage, k, linear[stage, state_size + i, k], action, i, n)
         if uses[stage, 2]:
             for i in range(state_size):
-                _add_scaled(row, linear[stage, state_size + action_size + i, k], reached[i], n)
+                _add_scaled(out, stage, k, linear[stage, state_size + action_size + i, k], reached, i, n)
     _terms_into(terms, scales, term_start[stage], term_start[stage + 1], now, action, reached, n, term_values)
     for f in range(feature_start[stage], feature_start[stage + 1]):
-        _feature_into(features, f, term_values, n, feature_row)
+        _feature_into(features, f, term_values, n, feature_values, 0)
         for k in range(outputs[stage]):
-            _add_scaled(out[k], weights[f, k], feature_row, n)
+            _add_scaled(out, stage, k, weights[f, k], feature_values, 0, n)
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _project(states, n, space, stopped):  # pragma: no cover - compiled
+def _project(
+    states, n, periodic, periodic_low, periods, bounded, low, high, stop_at_low, stop_at_high, stopped
+):  # pragma: no cover - compiled
     """StateSpace.project of states[:, :n] in place: wrap the angles, clip the limits, apply the stops."""
-    periodic, periodic_low, periods, bounded, low, high, stop_at_low, stop_at_high = space
     for p in range(periodic.shape[0]):
-        row, start, period = states[periodic[p]], periodic_low[p], periods[p]
+        i, start, period = periodic[p], periodic_low[p], periods[p]
         for b in range(n):
-            offset = _floor_mod(row[b] - start, period)
+            offset = _floor_mod(states[i, b] - start, period)
             wrapped = start + (0.0 if offset >= period else offset)
-            row[b] = start if wrapped >= start + period else wrapped
+            states[i, b] = start if wrapped >= start + period else wrapped
     if bounded.shape[0] == 0:
         return
     with_stops = stop_at_low.any() or stop_at_high.any()
     if with_stops:
-        stopped[:, :n] = False
+        for j in range(states.shape[0]):
+            for b in range(n):
+                stopped[j, b] = False
     for c in range(bounded.shape[0]):
-        row = states[bounded[c]]
+        i = bounded[c]
         for b in range(n):
-            if row[b] < low[c]:
-                row[b] = low[c]
+            if states[i, b] < low[c]:
+                states[i, b] = low[c]
                 if with_stops:
                     for j in range(states.shape[0]):
                         stopped[j, b] |= stop_at_low[c, j] > 0.0
-            elif row[b] > high[c]:
-                row[b] = high[c]
+            elif states[i, b] > high[c]:
+                states[i, b] = high[c]
                 if with_stops:
                     for j in range(states.shape[0]):
                         stopped[j, b] |= stop_at_high[c, j] > 0.0
@@ -305,18 +310,20 @@ def _episode_returns(
     family, gain, noise_std, inverse_scale, action_low, action_high = policy
     policy_terms, policy_scales, policy_features = policy_tables
     above, below, rule_rewards, with_rule_rewards = rules
+    terms, scales, features, weights, term_start, feature_start, linear, uses, outputs = program
+    periodic, periodic_low, periods, bounded, low, high, stop_at_low, stop_at_high = space
     horizon, n_rollouts, action_size = noise.shape
     n_rows, state_size = starts.shape
     n_params = thetas.shape[1]
     n_phi = policy_features.shape[0]
     n_rules = above.shape[0]
     n_slots = max(1, min(n_slots, n_rows))
-    width = max(1, program[6].shape[2])
+    width = max(1, linear.shape[2])
     now, reached = np.empty((state_size, n_slots)), np.empty((state_size, n_slots))
     scaled, action = np.empty((state_size, n_slots)), np.empty((action_size, n_slots))
     phi = np.empty((max(n_phi, 1), n_slots))
-    term_values = np.empty((max(program[0].shape[0], policy_terms.shape[0], 1), n_slots))
-    feature_row = np.empty(n_slots)
+    term_values = np.empty((max(terms.shape[0], policy_terms.shape[0], 1), n_slots))
+    feature_values = np.empty((1, n_slots))
     out = np.empty((4, width, n_slots))
     stopped = np.empty((state_size, n_slots), dtype=np.bool_)
     theta = np.empty((n_params, n_slots))
@@ -341,17 +348,16 @@ def _episode_returns(
             policy_terms, policy_scales, 0, policy_terms.shape[0], scaled, action, scaled, n, term_values
         )
         for f in range(n_phi):
-            _feature_into(policy_features, f, term_values, n, phi[f])
+            _feature_into(policy_features, f, term_values, n, phi, f)
         for k in range(action_size):
-            activation = action[k]
             for b in range(n):
-                activation[b] = 0.0
+                action[k, b] = 0.0
             for j in range(n_phi):
-                weights, values = theta[k * n_phi + j], phi[j]
+                c = k * n_phi + j
                 for b in range(n):
-                    activation[b] += weights[b] * values[b]
+                    action[k, b] += theta[c, b] * phi[j, b]
             for b in range(n):
-                value = gain * activation[b]
+                value = gain * action[k, b]
                 draw = noise[t_of[b], row_of[b] % n_rollouts, k]
                 if family == 0:  # linear Gaussian: clip(mean + noise_std * eps, low, high)
                     value = value + noise_std * draw
@@ -359,34 +365,117 @@ def _episode_returns(
                         value = action_low[k]
                     if value > action_high[k]:
                         value = action_high[k]
-                    activation[b] = value
+                    action[k, b] = value
                 else:  # logistic: high with probability sigmoid(activation)
-                    activation[b] = (
+                    action[k, b] = (
                         action_high[k] if draw < 0.5 + 0.5 * np.tanh(0.5 * value) else action_low[k]
                     )
         # Stage 0, the learned transition model (eq. 18): s' = s + w . f(s, a), then the state space.
-        _stage(0, program, now, action, now, n, term_values, feature_row, out[0])
+        _stage(
+            0,
+            terms,
+            scales,
+            features,
+            weights,
+            term_start,
+            feature_start,
+            linear,
+            uses,
+            outputs,
+            now,
+            action,
+            now,
+            n,
+            term_values,
+            feature_values,
+            out,
+        )
         for i in range(state_size):
             for b in range(n):
                 reached[i, b] = now[i, b] + out[0, i, b]
         if with_space:
-            _project(reached, n, space, stopped)
+            _project(
+                reached,
+                n,
+                periodic,
+                periodic_low,
+                periods,
+                bounded,
+                low,
+                high,
+                stop_at_low,
+                stop_at_high,
+                stopped,
+            )
         # Stage 1, the learned reward model (eq. 18): r = w_r . g(s, a, s').
-        _stage(1, program, now, action, reached, n, term_values, feature_row, out[1])
+        _stage(
+            1,
+            terms,
+            scales,
+            features,
+            weights,
+            term_start,
+            feature_start,
+            linear,
+            uses,
+            outputs,
+            now,
+            action,
+            reached,
+            n,
+            term_values,
+            feature_values,
+            out,
+        )
         # Stage 2, the termination rules at the state reached; stage 3, their reward features there.
         any_fired = False
         for b in range(n):
             first[b] = -1
         if n_rules > 0:
-            _stage(2, program, reached, action, reached, n, term_values, feature_row, out[2])
+            _stage(
+                2,
+                terms,
+                scales,
+                features,
+                weights,
+                term_start,
+                feature_start,
+                linear,
+                uses,
+                outputs,
+                reached,
+                action,
+                reached,
+                n,
+                term_values,
+                feature_values,
+                out,
+            )
             for rule in range(n_rules - 1, -1, -1):  # the first rule that fires is the one that counts
-                values = out[2, rule]
                 for b in range(n):
-                    if values[b] > above[rule] or values[b] < below[rule]:
+                    if out[2, rule, b] > above[rule] or out[2, rule, b] < below[rule]:
                         first[b] = rule
                         any_fired = True
             if any_fired and with_rule_rewards:
-                _stage(3, program, reached, action, reached, n, term_values, feature_row, out[3])
+                _stage(
+                    3,
+                    terms,
+                    scales,
+                    features,
+                    weights,
+                    term_start,
+                    feature_start,
+                    linear,
+                    uses,
+                    outputs,
+                    reached,
+                    action,
+                    reached,
+                    n,
+                    term_values,
+                    feature_values,
+                    out,
+                )
         # Each slot's step: the reward, the end of its episode, and the next row for a slot that ended.
         for b in range(n - 1, -1, -1):
             step_reward = out[1, 0, b]
