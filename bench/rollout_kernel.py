@@ -4,13 +4,16 @@ A real MBOA cart-pole study (the preset) is run for ``n`` trials; one cold ask i
 it makes to ``model_mean`` (the stored thetas, each DIRECT batch, the polish) is recorded with its
 arguments. Those same calls are replayed, in one process with BLAS pinned to one thread, by
 
-* the compiled kernel as the optimizer runs it (rollout_kernel.py, 64 episodes stepped together);
+* the compiled kernel as the optimizer runs it (rollout_kernel.py, 64 episodes stepped together), and the
+  same with all of the ask's thetas from the drawn start states in one call (what batching DIRECT's
+  iterations would give it: the call count hardly matters to the kernel);
 * the same kernel stepping one episode at a time (1 slot): the table lookups paid at every step of every
   episode, which is what a per-episode compiled loop costs;
 * the numpy implementation (rollouts.model_mean_numpy), call by call, as the optimizer ran before the kernel;
 * the numpy implementation with all of the ask's thetas in one call (what batching DIRECT's iterations
   could at best give the numpy form, ignoring that DIRECT cannot know its later points in advance);
 
+(the one-call rows leave out the calls from the stored trials' own first states, so they do slightly less work)
 and a plain numpy matrix product of the same number of rows as the simulated steps (the transition
 model's product alone, (rows x features) @ (features x state)), the arithmetic floor of a vectorized step.
 
@@ -91,12 +94,19 @@ def replay(calls, repeats: int) -> dict[str, float]:
         p = plain[0]
         model_mean_numpy(everything, p[1], p[2], p[3], p[4], p[5])
 
+    everything_starts = np.tile(plain[0][4].initial_states, (len(everything), 1))
+
+    def kernel_one_call():
+        p, k = plain[0], kernels[prepared.index(plain[0])]
+        k.episode_returns(everything, everything_starts, p[4].policy_noise, p[5])
+
     model = prepared[0][1]
     features = np.random.default_rng(0).normal(size=(steps, len(model.transition_features)))
     weights = model.transition_weights.T.copy()
     timings = {}
     for name, run in (
         ("kernel, 64 slots (as the optimizer runs it)", lambda: kernel(64)),
+        ("kernel, all thetas of the ask in one call", kernel_one_call),
         ("kernel, 1 slot (one episode at a time)", lambda: kernel(1)),
         ("numpy, call by call (before the kernel)", numpy_per_call),
         ("numpy, all thetas of the ask in one call", numpy_one_call),
