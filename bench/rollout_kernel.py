@@ -13,9 +13,9 @@ arguments. Those same calls are replayed, in one process with BLAS pinned to one
 * the numpy implementation with all of the ask's thetas in one call (what batching DIRECT's iterations
   could at best give the numpy form, ignoring that DIRECT cannot know its later points in advance);
 
-(the one-call rows leave out the calls from the stored trials' own first states, so they do slightly less work)
-and a plain numpy matrix product of the same number of rows as the simulated steps (the transition
-model's product alone, (rows x features) @ (features x state)), the arithmetic floor of a vectorized step.
+and a plain numpy matrix product of the same number of rows as the simulated steps (the transition model's
+product alone, (rows x features) @ (features x state)), the arithmetic floor of a vectorized step. The
+one-call rows leave out the calls from the stored trials' own first states, so they do slightly less work.
 
     python -m mboa.bench.rollout_kernel [--sizes 50,200] [--repeats 3] [--write docs/results/rollout_kernel.md]
 """
