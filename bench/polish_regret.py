@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
             table.append(f"| {kernel} | {'on' if polish else 'off'} | {quartiles(regrets)} | {per_seed} |")
             print(table[-1], flush=True)
     timing = ["| n | ask, polish off [ms] | ask, polish on [ms] | added [ms] |", "|---|---|---|---|"]
-    for n in (int(size) for size in args.sizes.split(",")):
+    for n in (int(size) for size in args.sizes.split(",") if size):
         off, on = ask_seconds(n, False, args.repeats), ask_seconds(n, True, args.repeats)
         timing.append(f"| {n} | {off * 1e3:.1f} | {on * 1e3:.1f} | {(on - off) * 1e3:.1f} |")
         print(timing[-1], flush=True)

@@ -286,7 +286,9 @@ def test_mboa_polishes_through_the_model_mean_memo_and_is_not_worse_than_direct(
     recomputed = log_expected_improvement(mean, var, float(data.y.max()))
     assert recomputed[0] == pytest.approx(with_polish.info.acquisition, rel=1e-12, abs=1e-12)
     assert recomputed[0] >= recomputed[1] == pytest.approx(without.info.acquisition, rel=1e-12, abs=1e-12)
-    assert with_polish.info.polish_evaluations > 0
+    # the same DIRECT points in both (the same data, no running trial); the polish's went into the memo too
+    added = len(data.model_mean) - len(off.data_version().model_mean)
+    assert 0 < added <= with_polish.info.polish_evaluations
 
 
 def test_with_the_polish_off_the_proposal_is_directs_best_point_as_before():

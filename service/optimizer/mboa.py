@@ -77,8 +77,9 @@ DATA_VERSION_STREAM = 1
 # searches from the whole box with the whole budget (bench/ask_burst.py compares the two).
 ACQUISITION_REFINE_FRACTION = 0.1
 # The local polish's default budget in points, as a multiple of DIRECT's (acquisition.polish_budget overrides
-# it). BOA on Hartmann-6 (60 trials, budget 400, 3 starts) needed a median of ~600 points per ask to converge;
-# 400 left the regret at 3e-3, 800 brought it to 6e-4 (5 seeds; docs/results/polish_regret.md).
+# it). BOA on Hartmann-6 (se_ard, 60 trials, budget 400, 3 starts, 5 seeds) used a median of ~600 points per
+# ask without a cap; a cap of 400 left the median regret at 3.3e-3, 800 gave 6.0e-4, as good as no cap
+# (docs/results/polish_regret.md).
 POLISH_BUDGET_FACTOR = 2
 
 

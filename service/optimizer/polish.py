@@ -178,7 +178,7 @@ def polish_minimize(
                 best["x"], best["f"] = batch[at].copy(), float(f[at])
         if not finite.all():
             raise _OutOfBudget  # garbage: this start ends here
-        return float(f[0]), (f[1:] - f[0]) / h
+        return float(f[0]), (f[1:] - f[0]) / (np.diagonal(batch[1:]) - x)  # the steps as rounded
 
     n_done = 0
     for j, index in enumerate(starts.tolist()):
