@@ -314,7 +314,8 @@ class AcquisitionSpec(_Strict):
         ge=1,
         le=100_000,
         description="the most points the polish evaluates over all its starts (each gradient is d + 1 "
-        "points in one batch); default: twice budget",
+        "points in one batch); default: twice budget for BOA, a quarter of budget for MBOA (where each point "
+        "costs the model rollouts of eq. 11)",
     )
 
 

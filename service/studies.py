@@ -68,7 +68,7 @@ from mboa.service.auth import Forbidden, Unauthorized
 from mboa.service.compute import AheadControl, Compute
 from mboa.service.optimizer import Optimizer
 from mboa.service.optimizer.diagnostics import model_diagnostics
-from mboa.service.optimizer.mboa import SAME_THETA_TOLERANCE, Suggestion
+from mboa.service.optimizer.mboa import SAME_THETA_TOLERANCE, Suggestion, polish_budget
 from mboa.service.optimizer.models import EpisodeData
 from mboa.service.store import Store, StoredTrajectory, StudyExists, StudyHeld, TrialRecord
 
@@ -173,12 +173,13 @@ def check_limits(spec: StudySpec, limits: Limits) -> None:
     if spec.model is None:
         return
     model = spec.model
-    steps = model.rollouts * model.horizon * spec.acquisition.budget
+    points = spec.acquisition.budget + (polish_budget(spec) if spec.acquisition.polish else 0)
+    steps = model.rollouts * model.horizon * points
     if steps > limits.max_rollout_steps:
         raise InvalidRequest(
-            f"model.rollouts x model.horizon x acquisition.budget = {model.rollouts} x {model.horizon} x "
-            f"{spec.acquisition.budget} = {steps} model steps per ask; this server allows at most "
-            f"{limits.max_rollout_steps} (fewer rollouts, a shorter horizon or a smaller budget)"
+            f"model.rollouts x model.horizon x (acquisition.budget + the polish's points) = {model.rollouts} x "
+            f"{model.horizon} x {points} = {steps} model steps per ask; this server allows at most "
+            f"{limits.max_rollout_steps} (fewer rollouts, a shorter horizon, a smaller budget or polish_budget)"
         )
     needed = rollout_bytes(spec)
     if needed > limits.max_rollout_bytes:

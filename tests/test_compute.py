@@ -47,8 +47,11 @@ def compute():
 
 
 def slow_spec(name: str = "slow"):
-    """An MBOA ask of several seconds: room to pause, cancel or kill it midway."""
-    return preset(name=name, acquisition={"budget": 1500})
+    """An MBOA ask of several seconds: room to pause, cancel or kill it midway (the compiled rollout kernel
+    takes about 0.5 s for 6 rollouts and a budget of 1500, so 30 rollouts and a budget of 3000)."""
+    return preset(
+        name=name, acquisition={"budget": 3000}, model={**preset().model.model_dump(), "rollouts": 30}
+    )
 
 
 @pytest.mark.parametrize("algorithm", ["mboa", "boa"])

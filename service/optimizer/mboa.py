@@ -69,6 +69,12 @@ from mboa.service.optimizer.rollouts import Termination, draw_common_random_numb
 MODEL_MEAN_CLIP = 1e3
 # Two thetas closer than this (max-norm) are the same policy.
 SAME_THETA_TOLERANCE = 1e-9
+# A point this close (max-norm) to a running theta is not proposed: it is that policy again (a polish's
+# finite-difference step, 1e-7, or two DIRECT centres 13 trisections deep).
+RUNNING_SEPARATION = 1e-6
+# The polished point replaces DIRECT's only when better by more than this (relative, at least absolute):
+# an acquisition flat to rounding (log EI of -1.8e-4 both, early in a study) is no reason to leave the grid.
+POLISH_MARGIN = 1e-9
 # Entropy tag of the generator of one data version (model rollouts' random numbers, GP restarts): a seed
 # sequence of another length than the per-key one [seed, key] of the initial design, so the two never meet.
 DATA_VERSION_STREAM = 1
@@ -81,6 +87,23 @@ ACQUISITION_REFINE_FRACTION = 0.1
 # ask without a cap; a cap of 400 left the median regret at 3.3e-3, 800 gave 6.0e-4, as good as no cap
 # (docs/results/polish_regret.md).
 POLISH_BUDGET_FACTOR = 2
+# For MBOA each polish point costs N model rollouts of eq. 11, and the polish's points are near the
+# acquisition's maximum, the longest simulated episodes: at twice the budget the polish tripled a cart-pole
+# ask. A quarter of DIRECT's budget (100 points at 400) reached the same log EI as 800 points in asks at
+# 10, 20, 35 and 50 trials of a cart-pole study, for 0.02-0.03 s more per ask (docs/results/ask_latency.md).
+MODEL_POLISH_BUDGET_FRACTION = 0.25
+
+
+def polish_budget(spec: StudySpec) -> int:
+    """The most points an ask's local polish evaluates (see ``Optimizer._polish_budget``)."""
+    acquisition = spec.acquisition
+    if acquisition.polish_budget is not None:
+        budget = acquisition.polish_budget
+    elif spec.algorithm == "mboa":
+        budget = int(MODEL_POLISH_BUDGET_FRACTION * acquisition.budget)
+    else:
+        budget = POLISH_BUDGET_FACTOR * acquisition.budget
+    return max(budget, spec.n_params + 1)
 
 
 @dataclass(frozen=True)
@@ -626,18 +649,23 @@ class Optimizer:
             )
         candidates, values = result.points, result.values
         polished = None
-        if acquisition_spec.polish:
-            # The local polish (polish.py): L-BFGS-B from DIRECT's best distinct points on the same
-            # acquisition (its model means memoized). Its best point joins DIRECT's after them, so it is the
-            # proposal only where it is strictly better, and never a running theta.
+        free = self._away_from(result.points, running, SAME_THETA_TOLERANCE)
+        if acquisition_spec.polish and free.any():
+            # The local polish (polish.py): L-BFGS-B from DIRECT's best distinct points that are not running
+            # thetas, on the same acquisition (its model means memoized). Its best point joins DIRECT's after
+            # them, so it is the proposal only where it is strictly better than every DIRECT point that may
+            # be proposed, and never within RUNNING_SEPARATION of a running theta (its finite differences
+            # would otherwise hand out a running policy again, a step of 1e-7 away).
             polished = polish_minimize(
                 minus_acquisition(posterior, counted=False),
                 bounds,
-                result.points,
-                result.values,
+                result.points[free],
+                result.values[free],
                 self._polish_budget(),
             )
-            if polished.improved:
+            best_free = float(np.min(result.values[free]))
+            better = polished.improved and polished.fun < best_free - POLISH_MARGIN * max(1.0, abs(best_free))
+            if better and self._away_from(polished.x[None], running, RUNNING_SEPARATION)[0]:
                 candidates = np.vstack([result.points, polished.x[None]])
                 values = np.append(result.values, polished.fun)
         theta, value = self._best_not_running(candidates, values, running, rng)
@@ -673,10 +701,9 @@ class Optimizer:
 
     def _polish_budget(self) -> int:
         """The most points the local polish of the acquisition evaluates: ``acquisition.polish_budget``, by
-        default twice DIRECT's budget (POLISH_BUDGET_FACTOR), and never fewer than one gradient (d + 1)."""
-        spec = self.spec.acquisition
-        budget = spec.polish_budget if spec.polish_budget is not None else POLISH_BUDGET_FACTOR * spec.budget
-        return max(budget, self.d + 1)
+        default twice DIRECT's budget for BOA (POLISH_BUDGET_FACTOR) and a quarter of it for MBOA
+        (MODEL_POLISH_BUDGET_FRACTION), and never fewer than one gradient (d + 1)."""
+        return polish_budget(self.spec)
 
     def _budget_split(self) -> tuple[int, int]:
         """(base, refine): DIRECT points of a data version's base search and of each ask's own search.
@@ -781,20 +808,25 @@ class Optimizer:
         around = fit(None, y - beta_fit.beta * m)  # eq. 15 at that beta
         return replace(around, beta=beta_fit.beta, beta_clipped=beta_fit.beta_clipped)
 
+    @staticmethod
+    def _away_from(points: np.ndarray, running: np.ndarray, tolerance: float) -> np.ndarray:
+        """Whether each point is farther than ``tolerance`` (max-norm) from every running theta."""
+        if not len(running):
+            return np.ones(len(points), dtype=bool)
+        return np.abs(points[:, None, :] - running[None, :, :]).max(axis=2).min(axis=1) > tolerance
+
     def _best_not_running(
         self, points: np.ndarray, values: np.ndarray, running: np.ndarray, rng: np.random.Generator
     ) -> tuple[np.ndarray, float]:
-        """The best evaluated point that is not a running theta (so parallel workers never share one).
+        """The best evaluated point not within RUNNING_SEPARATION of a running theta (so parallel workers never
+        share a policy).
 
         ``points`` are DIRECT's, then the polished point when the polish improved on DIRECT: ties go to the
         earlier point (a stable sort), so a theta DIRECT evaluated, a completed one included, is proposed
         only where no polished point is strictly better.
         """
         order = np.argsort(values, kind="stable")
-        if not len(running):
-            return points[order[0]].copy(), float(values[order[0]])
-        distance = np.abs(points[order][:, None, :] - running[None, :, :]).max(axis=2).min(axis=1)
-        free = np.flatnonzero(distance > SAME_THETA_TOLERANCE)
+        free = np.flatnonzero(self._away_from(points[order], running, RUNNING_SEPARATION))
         if len(free):
             return points[order[free[0]]].copy(), float(values[order[free[0]]])
         return rng.uniform(-1.0, 1.0, self.d), float("nan")
