@@ -874,6 +874,8 @@ class Studies:
             "timings": suggestion.info.timings,
             "memo_hits": suggestion.info.memo_hits,
             "n_evaluations": suggestion.info.n_evaluations,
+            "polish_evaluations": suggestion.info.polish_evaluations,
+            "polish_improved": suggestion.info.polish_improved,
             "hyperparameters": suggestion.info.hyperparameters,
             "predicted_mean": suggestion.info.predicted_mean,
             "predicted_sd": suggestion.info.predicted_sd,
