@@ -371,25 +371,10 @@ def _episode_returns(
                         action_high[k] if draw < 0.5 + 0.5 * np.tanh(0.5 * value) else action_low[k]
                     )
         # Stage 0, the learned transition model (eq. 18): s' = s + w . f(s, a), then the state space.
-        _stage(
-            0,
-            terms,
-            scales,
-            features,
-            weights,
-            term_start,
-            feature_start,
-            linear,
-            uses,
-            outputs,
-            now,
-            action,
-            now,
-            n,
-            term_values,
-            feature_values,
-            out,
-        )
+        _stage(  # the program's arrays one by one: see above
+            0, terms, scales, features, weights, term_start, feature_start, linear, uses, outputs,
+            now, action, now, n, term_values, feature_values, out,
+        )  # fmt: skip
         for i in range(state_size):
             for b in range(n):
                 reached[i, b] = now[i, b] + out[0, i, b]
@@ -408,74 +393,29 @@ def _episode_returns(
                 stopped,
             )
         # Stage 1, the learned reward model (eq. 18): r = w_r . g(s, a, s').
-        _stage(
-            1,
-            terms,
-            scales,
-            features,
-            weights,
-            term_start,
-            feature_start,
-            linear,
-            uses,
-            outputs,
-            now,
-            action,
-            reached,
-            n,
-            term_values,
-            feature_values,
-            out,
-        )
+        _stage(  # the program's arrays one by one: see above
+            1, terms, scales, features, weights, term_start, feature_start, linear, uses, outputs,
+            now, action, reached, n, term_values, feature_values, out,
+        )  # fmt: skip
         # Stage 2, the termination rules at the state reached; stage 3, their reward features there.
         any_fired = False
         for b in range(n):
             first[b] = -1
         if n_rules > 0:
-            _stage(
-                2,
-                terms,
-                scales,
-                features,
-                weights,
-                term_start,
-                feature_start,
-                linear,
-                uses,
-                outputs,
-                reached,
-                action,
-                reached,
-                n,
-                term_values,
-                feature_values,
-                out,
-            )
+            _stage(  # the program's arrays one by one: see above
+                2, terms, scales, features, weights, term_start, feature_start, linear, uses, outputs,
+                reached, action, reached, n, term_values, feature_values, out,
+            )  # fmt: skip
             for rule in range(n_rules - 1, -1, -1):  # the first rule that fires is the one that counts
                 for b in range(n):
                     if out[2, rule, b] > above[rule] or out[2, rule, b] < below[rule]:
                         first[b] = rule
                         any_fired = True
             if any_fired and with_rule_rewards:
-                _stage(
-                    3,
-                    terms,
-                    scales,
-                    features,
-                    weights,
-                    term_start,
-                    feature_start,
-                    linear,
-                    uses,
-                    outputs,
-                    reached,
-                    action,
-                    reached,
-                    n,
-                    term_values,
-                    feature_values,
-                    out,
-                )
+                _stage(  # the program's arrays one by one: see above
+                    3, terms, scales, features, weights, term_start, feature_start, linear, uses, outputs,
+                    reached, action, reached, n, term_values, feature_values, out,
+                )  # fmt: skip
         # Each slot's step: the reward, the end of its episode, and the next row for a slot that ended.
         for b in range(n - 1, -1, -1):
             step_reward = out[1, 0, b]
