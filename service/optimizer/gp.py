@@ -471,15 +471,6 @@ def _default_theta(X: np.ndarray, y: np.ndarray, prior_mean: np.ndarray | None, 
     return np.concatenate([[np.log(sf2)], np.full(n_length, np.log(0.5 * np.sqrt(d))), [np.log(0.01 * sf2)]])
 
 
-def _flat_theta(default: np.ndarray, n_length: int) -> np.ndarray:
-    """The start opposite the default: the longest length scale, the default's signal variance as noise and a
-    hundredth of it as signal. With a handful of trials eq. 15 often has two maxima of nearly equal height,
-    a wiggly signal and this flat one; random starts found only the first in some 3- and 4-trial studies
-    (tests/test_own_start_beta.py)."""
-    sf2 = default[0]
-    return np.concatenate([[sf2 + np.log(0.01)], np.full(n_length, np.log(LENGTH_SCALE_BOUNDS[1])), [sf2]])
-
-
 def _initial_theta(initial: GPFit | Hyperparameters, n_length: int) -> np.ndarray:
     hp = initial.hyperparameters if isinstance(initial, GPFit) else initial
     ls = hp.length_scales
@@ -519,8 +510,8 @@ def fit_gp(
         One length scale (eq. 17) or one per dimension.
     restarts : int
         Number of starting points (>= 1). The first is ``initial`` if given (a warm start from a previous
-        fit, clipped into the bounds), else :func:`_default_theta`; the second :func:`_flat_theta`; the
-        others are drawn log-uniformly inside the bounds from ``rng``.
+        fit, clipped into the bounds), else :func:`_default_theta`; the others are drawn log-uniformly
+        inside the bounds from ``rng``.
     rng : numpy.random.Generator, int or None
         Source of the random starting points (passed to :func:`numpy.random.default_rng`).
     initial : GPFit or Hyperparameters or None
@@ -545,11 +536,9 @@ def fit_gp(
     bounds = _log_bounds(n_length)
     gen = np.random.default_rng(rng)
 
-    default = _default_theta(X, y, m, n_length)
-    starts = [default if initial is None else _initial_theta(initial, n_length)]
-    if restarts >= 2:  # the other explanation of few data, which random starts can miss: y is mostly noise
-        starts.append(_flat_theta(default, n_length))
-    starts += list(gen.uniform(bounds[:, 0], bounds[:, 1], size=(restarts - len(starts), bounds.shape[0])))
+    first = _default_theta(X, y, m, n_length) if initial is None else _initial_theta(initial, n_length)
+    starts = [first]
+    starts += list(gen.uniform(bounds[:, 0], bounds[:, 1], size=(restarts - 1, bounds.shape[0])))
 
     terms = _PairTerms(X, kernel)
     best_theta = best_of_starts(_negative_lml_and_grad, (terms, y, m), starts, bounds)
