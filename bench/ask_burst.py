@@ -283,7 +283,8 @@ def main(argv: list[str] | None = None) -> int:
     context = (
         f"cart-pole preset: horizon {spec.model.horizon}, {spec.model.rollouts} model rollouts, DIRECT budget "
         f"{spec.acquisition.budget} (locally_biased={spec.acquisition.locally_biased}), GP restarts "
-        f"{spec.gp.restarts}; study: seed {args.seed}, {args.n_complete} complete trials (run with the "
+        f"{mboa_optimizer.gp_restarts(spec.gp.restarts, args.n_complete)}; study: seed {args.seed}, "
+        f"{args.n_complete} complete trials (run with the "
         "warm-started search) and 1 running; every measurement on a copy of the study in a new Studies "
         f"(nothing computed ahead, prefetch off); burst through Studies.ask from {args.workers} threads, "
         f"{os.cpu_count()} ask threads; reads every 10 ms from one more thread. Before this change the "

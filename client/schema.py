@@ -279,12 +279,19 @@ class GPSpec(_Strict):
     """The Gaussian process over returns: the ``se`` kernel of eq. 17 (one length scale) or ``se_ard``.
 
     ``fit="marginal_likelihood"`` (default) fits signal variance, length scale(s) and noise by eq. 15 with
-    ``restarts`` starting points; ``fit="fixed"`` uses the values given here (variances in return units squared).
+    ``restarts`` starting points (by default fewer as the trials grow: mboa.gp_restarts); ``fit="fixed"``
+    uses the values given here (variances in return units squared).
     """
 
     kernel: Literal["se", "se_ard"] = "se"
     fit: Literal["marginal_likelihood", "fixed"] = "marginal_likelihood"
-    restarts: int = Field(default=5, ge=1, le=100)
+    restarts: int | None = Field(
+        default=None,
+        ge=1,
+        le=100,
+        description="starting points of the marginal-likelihood fit; default: 5 below 50 completed trials, "
+        "2 below 100, 1 from 100 on",
+    )
     signal_variance: PositiveFloat | None = None
     length_scale: PositiveFloat | tuple[PositiveFloat, ...] | None = None
     noise_variance: PositiveFloat | None = None

@@ -94,6 +94,18 @@ POLISH_BUDGET_FACTOR = 2
 MODEL_POLISH_BUDGET_FRACTION = 0.25
 
 
+def gp_restarts(restarts: int | None, n: int) -> int:
+    """The starting points of the GP fit of eq. 15 at n completed trials: the spec's ``gp.restarts``, or by
+    default 5 below 50 trials, 2 below 100 and 1 from 100 on. With few trials the likelihood can have
+    several maxima; with many, one start from the default point found the same maximum as 5 and the same
+    next theta (to 3e-6) in asks at 100, 200 and 400 trials of Branin, Hartmann-6 and a cart-pole MBOA study,
+    and each further start cost more than the rest of the ask (a Branin BOA ask at 400 trials: 3.06 s with
+    5, 0.52 s with 1)."""
+    if restarts is not None:
+        return restarts
+    return 5 if n < 50 else 2 if n < 100 else 1
+
+
 def polish_budget(spec: StudySpec) -> int:
     """The most points an ask's local polish evaluates (see ``Optimizer._polish_budget``)."""
     acquisition = spec.acquisition
@@ -799,8 +811,10 @@ class Optimizer:
                 return fixed_gp_fit(X, residual, prior_mean, hp)
         else:
             # No warm start from an earlier data version: the fit is a function of this data version alone.
+            restarts = gp_restarts(gp.restarts, len(X))
+
             def fit(prior_mean: np.ndarray | None, residual: np.ndarray) -> GPFit:
-                return fit_gp(X, residual, prior_mean, kernel=gp.kernel, restarts=gp.restarts, rng=rng)
+                return fit_gp(X, residual, prior_mean, kernel=gp.kernel, restarts=restarts, rng=rng)
 
         if m is None or m_own_start is None or np.array_equal(m, m_own_start):
             return fit(m, y)
