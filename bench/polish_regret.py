@@ -19,35 +19,17 @@ import time
 
 import numpy as np
 
+from mboa.bench.peers import hartmann6
 from mboa.bench.results import write_result
 from mboa.client.schema import StudySpec
 from mboa.service.optimizer import Optimizer
 
 HARTMANN6_MAX = 3.32237
-_A = np.array(
-    [
-        [10, 3, 17, 3.5, 1.7, 8],
-        [0.05, 10, 17, 0.1, 8, 14],
-        [3, 3.5, 1.7, 10, 17, 8],
-        [17, 8, 0.05, 10, 0.1, 14],
-    ]
-)
-_P = 1e-4 * np.array(
-    [
-        [1312, 1696, 5569, 124, 8283, 5886],
-        [2329, 4135, 8307, 3736, 1004, 9991],
-        [2348, 1451, 3522, 2883, 3047, 6650],
-        [4047, 8828, 8732, 5743, 1091, 381],
-    ]
-)
-_ALPHA = np.array([1.0, 1.2, 3.0, 3.2])
 
 
 def hartmann6_return(theta: np.ndarray) -> np.ndarray:
     """Minus the standard Hartmann-6 function at u = (theta + 1) / 2, for thetas (k, 6) in [-1, 1]^6."""
-    u = (np.atleast_2d(theta) + 1.0) / 2.0
-    inner = np.sum(_A[None] * (u[:, None, :] - _P[None]) ** 2, axis=2)
-    return (_ALPHA * np.exp(-inner)).sum(axis=1)
+    return -hartmann6((np.atleast_2d(theta) + 1.0) / 2.0)
 
 
 def spec(seed: int, polish: bool, kernel: str = "se", n_random: int = 1, budget: int = 400) -> StudySpec:

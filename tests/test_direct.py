@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from scipy.optimize import direct as scipy_direct
 
+from mboa.bench.peers import hartmann6
 from mboa.service.optimizer.direct import DirectResult, direct_minimize
 
 # ----------------------------------------------------------------------------------------------------------
@@ -27,30 +28,6 @@ def branin(X: np.ndarray) -> np.ndarray:
     x, y = X[:, 0], X[:, 1]
     b, c, t = 5.1 / (4 * np.pi**2), 5 / np.pi, 1 / (8 * np.pi)
     return (y - b * x**2 + c * x - 6) ** 2 + 10 * (1 - t) * np.cos(x) + 10
-
-
-_H6_A = np.array(
-    [
-        [10, 3, 17, 3.5, 1.7, 8],
-        [0.05, 10, 17, 0.1, 8, 14],
-        [3, 3.5, 1.7, 10, 17, 8],
-        [17, 8, 0.05, 10, 0.1, 14],
-    ]
-)
-_H6_P = 1e-4 * np.array(
-    [
-        [1312, 1696, 5569, 124, 8283, 5886],
-        [2329, 4135, 8307, 3736, 1004, 9991],
-        [2348, 1451, 3522, 2883, 3047, 6650],
-        [4047, 8828, 8732, 5743, 1091, 381],
-    ]
-)
-_H6_ALPHA = np.array([1.0, 1.2, 3.0, 3.2])
-
-
-def hartmann6(X: np.ndarray) -> np.ndarray:
-    inner = np.sum(_H6_A[None] * (X[:, None, :] - _H6_P[None]) ** 2, axis=2)
-    return -(_H6_ALPHA * np.exp(-inner)).sum(axis=1)
 
 
 SPHERE_OPTIMUM = np.array([0.3, -0.55, 0.71, -0.2])
