@@ -14,9 +14,10 @@ Each ask runs the steps of Algorithm 2, each a function of its own module:
    parts: a *base search* of 90% of the budget on the completed trials' posterior (once per data version),
    then each ask's own search, which values the base search's rectangles under its own acquisition (with
    its running trials, step 6) and divides them further for the remaining 10% (DIRECT warm-started).
-   Then a local polish (``polish_minimize``, polish.py): L-BFGS-B from DIRECT's best 3 distinct points on
-   the same acquisition, each gradient a forward difference evaluated as one batch; the polished point is
-   the proposal where it is strictly better than every DIRECT point (``acquisition.polish``, on by default).
+   Then a local polish (``polish_minimize``, polish.py): L-BFGS-B from DIRECT's best 3 distinct points that
+   are not running thetas, on the same acquisition, each gradient a forward difference evaluated as one
+   batch; the polished point is the proposal where it is better than every such DIRECT point by more than
+   POLISH_MARGIN and not within RUNNING_SEPARATION of a running theta (``acquisition.polish``, on by default).
 6. Running trials: every theta handed out and not yet told is conditioned on as a "kriging believer"
    pseudo-observation (its value set to the posterior mean), which shrinks the variance there, so parallel
    workers get different thetas; a suggestion is never equal to a running theta.
@@ -107,7 +108,9 @@ def gp_restarts(restarts: int | None, n: int) -> int:
 
 
 def polish_budget(spec: StudySpec) -> int:
-    """The most points an ask's local polish evaluates (see ``Optimizer._polish_budget``)."""
+    """The most points an ask's local polish evaluates: ``acquisition.polish_budget``, by default twice
+    DIRECT's budget for BOA (POLISH_BUDGET_FACTOR) and a quarter of it for MBOA (MODEL_POLISH_BUDGET_FRACTION),
+    and never fewer than one gradient (d + 1)."""
     acquisition = spec.acquisition
     if acquisition.polish_budget is not None:
         budget = acquisition.polish_budget
@@ -135,7 +138,7 @@ class AskInfo:
         0  # DIRECT points whose m(D, theta) (eq. 11) an earlier ask of this data version computed
     )
     polish_evaluations: int = 0  # points the local polish of the acquisition evaluated (polish.py)
-    polish_improved: bool | None = None  # whether the polish beat DIRECT's best (None: no polish)
+    polish_improved: bool | None = None  # the polish found a better value than DIRECT (None: no polish)
     timings: dict[str, float] = field(default_factory=dict)
     seconds: float = 0.0
     requeued_from: int | None = None
@@ -673,7 +676,7 @@ class Optimizer:
                 bounds,
                 result.points[free],
                 result.values[free],
-                self._polish_budget(),
+                polish_budget(self.spec),
             )
             best_free = float(np.min(result.values[free]))
             better = polished.improved and polished.fun < best_free - POLISH_MARGIN * max(1.0, abs(best_free))
@@ -710,12 +713,6 @@ class Optimizer:
             timings=timings,
         )
         return theta, info
-
-    def _polish_budget(self) -> int:
-        """The most points the local polish of the acquisition evaluates: ``acquisition.polish_budget``, by
-        default twice DIRECT's budget for BOA (POLISH_BUDGET_FACTOR) and a quarter of it for MBOA
-        (MODEL_POLISH_BUDGET_FRACTION), and never fewer than one gradient (d + 1)."""
-        return polish_budget(self.spec)
 
     def _budget_split(self) -> tuple[int, int]:
         """(base, refine): DIRECT points of a data version's base search and of each ask's own search.

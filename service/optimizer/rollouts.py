@@ -13,8 +13,8 @@ step for all M x N simulated episodes).
 
 Common random numbers: every theta sees the same N initial states and the same policy noise, so within one
 ask m is a deterministic, smooth-as-possible function of theta and the differences between thetas are not
-drowned in Monte-Carlo noise. Early exit: finished episodes are dropped from the
-working arrays (the kernel gives their slot to the next episode), and the loop stops when none is left.
+drowned in Monte-Carlo noise. Early exit: finished episodes are dropped from the working arrays (the
+kernel gives their slot to the next episode), and the loop stops when none is left.
 
 When the study declares a state space (``model.periodic``, ``model.bounds``; ``StateSpace`` in models.py),
 every state of a rollout is put into it (``StateSpace.project``: angles wrapped into [low, low + period),
