@@ -25,7 +25,7 @@ import time
 
 import numpy as np
 
-from mboa.bench.demo import _free_port, _mboa_command
+from mboa.bench.demo import _free_port, start_server
 from mboa.bench.results import write_result
 from mboa.client.http import Client
 from mboa.client.policies import Policy
@@ -37,21 +37,9 @@ SETTINGS = (("1 study, 1 worker", 1, 1), ("1 study, 8 workers", 1, 8), ("4 studi
 
 def _serve(tmp: str) -> tuple[subprocess.Popen, str]:
     port = _free_port()
-    command = [*_mboa_command(), "serve", "--storage", f"sqlite:///{tmp}/t.db", "--http", f"127.0.0.1:{port}"]
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    server = subprocess.Popen(
-        command + ["--no-zenoh"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env
-    )
-    url = f"http://127.0.0.1:{port}"
-    client = Client(url)
-    for _ in range(600):
-        try:
-            client.health()
-            break
-        except Exception:
-            time.sleep(0.1)
-    client.close()
-    return server, url
+    server = start_server(f"sqlite:///{tmp}/t.db", port, ["--no-zenoh"], os.devnull, env=env)
+    return server, f"http://127.0.0.1:{port}"
 
 
 def _episode(spec, study, rng) -> None:
