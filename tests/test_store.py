@@ -370,3 +370,78 @@ def test_a_committed_write_survives_the_writer_being_killed(url):
         assert_same_trajectory(store.trajectory("pole", 0), trajectory)
     finally:
         store.close()
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Deleting a study.
+
+
+def fill_study(store, name: str, n_trials: int, seed: int = 0) -> dict[int, StoredTrajectory]:
+    """A study with ``n_trials`` trials, the even ones complete with a trajectory; returns the trajectories."""
+    store.create_study(name, f'{{"name": "{name}"}}', 10.0 + seed)
+    trajectories = {}
+    for trial_id in range(n_trials):
+        trial = make_trial(name, trial_id, seed=seed)
+        store.insert_trial(trial)
+        if trial_id % 2 == 0:
+            trajectories[trial_id] = make_trajectory(T=5 + trial_id, seed=seed + trial_id)
+            store.complete_trial(
+                completed(trial, float(trial_id), trajectories[trial_id]), trajectories[trial_id]
+            )
+    return trajectories
+
+
+def test_delete_study_removes_it_whole_and_leaves_the_others_untouched(url):
+    store = open_store(url)
+    fill_study(store, "pole", 5)
+    kept_trajectories = fill_study(store, "other", 3, seed=7)
+    kept_trials = [record_fields(t) for t in store.trials("other")]
+    assert store.delete_study("pole") == 5
+    assert [s.name for s in store.studies()] == ["other"]
+    assert store.trials("pole") == [] and store.trajectories("pole") == {}
+    assert query(url, "SELECT COUNT(*) FROM trials WHERE study='pole'") == [(0,)]
+    assert query(url, "SELECT COUNT(*) FROM trajectories WHERE study='pole'") == [(0,)]
+    assert store.delete_study("pole") is None, "deleting it again finds nothing"
+    assert store.delete_study("nobody") is None
+    # The name is free again: a different spec, trial ids from 0 (no row of the old study is in the way).
+    store.create_study("pole", '{"name": "pole", "second": true}', 99.0)
+    store.insert_trial(make_trial("pole", 0, n_params=2))
+    store.close()
+
+    again = open_store(url)  # a restart does not bring the old study back
+    try:
+        assert [(s.name, s.spec_json) for s in again.studies()] == [
+            ("other", '{"name": "other"}'),
+            ("pole", '{"name": "pole", "second": true}'),
+        ]
+        assert [len(t.theta) for t in again.trials("pole")] == [2]
+        assert again.trajectories("pole") == {}
+        assert [record_fields(t) for t in again.trials("other")] == kept_trials
+        stored = again.trajectories("other")
+        assert sorted(stored) == sorted(kept_trajectories)
+        for trial_id, trajectory in kept_trajectories.items():
+            assert_same_trajectory(stored[trial_id], trajectory)
+    finally:
+        again.close()
+
+
+def test_delete_study_is_one_transaction(store, url):
+    """A delete that fails at its last statement (a trigger refuses to delete the study's row) leaves every
+    trial and trajectory where it was."""
+    trajectories = fill_study(store, "pole", 4)
+    if url.startswith("sqlite:"):
+        query(url, "CREATE TRIGGER keep BEFORE DELETE ON studies BEGIN SELECT RAISE(ABORT, 'kept'); END")
+    else:
+        query(
+            url,
+            "CREATE FUNCTION keep() RETURNS trigger AS $$ BEGIN RAISE EXCEPTION 'kept'; END $$ LANGUAGE plpgsql",
+        )
+        query(url, "CREATE TRIGGER keep BEFORE DELETE ON studies FOR EACH ROW EXECUTE FUNCTION keep()")
+    with pytest.raises(Exception, match="kept"):
+        store.delete_study("pole")
+    assert [s.name for s in store.studies()] == ["pole"]
+    assert [t.id for t in store.trials("pole")] == [0, 1, 2, 3]
+    assert sorted(store.trajectories("pole")) == sorted(trajectories)
+    query(url, "DROP TRIGGER keep" + ("" if url.startswith("sqlite:") else " ON studies"))
+    assert store.delete_study("pole") == 4, "no transaction was left open"
+    assert query(url, "SELECT COUNT(*) FROM trials") == [(0,)]

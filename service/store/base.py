@@ -275,6 +275,12 @@ class Store(ABC):
         """Write the completed trial and its trajectory in one transaction."""
 
     @abstractmethod
+    def delete_study(self, name: str) -> int | None:
+        """Delete a study with all its trials and trajectories in one transaction (nothing of it is left, so
+        the name can be created again). Returns how many trials it had, or None when no study of that name
+        is stored (nothing is written). Its claim is kept: :meth:`release_study` lets go of it."""
+
+    @abstractmethod
     def trials(self, study: str) -> list[TrialRecord]: ...
 
     @abstractmethod

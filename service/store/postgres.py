@@ -269,6 +269,16 @@ class PostgresStore(Store):
                 raise StudyExists(study.name) from None
             raise
 
+    def delete_study(self, name: str) -> int | None:
+        with self._pool.connection() as db:  # one transaction
+            # The study's row locked first: a concurrent delete of it waits, then finds nothing.
+            if db.execute("SELECT 1 FROM studies WHERE name=%s FOR UPDATE", (name,)).fetchone() is None:
+                return None
+            db.execute("DELETE FROM trajectories WHERE study=%s", (name,))
+            trials = db.execute("DELETE FROM trials WHERE study=%s", (name,)).rowcount
+            db.execute("DELETE FROM studies WHERE name=%s", (name,))
+            return trials
+
     def trials(self, study: str) -> list[TrialRecord]:
         with self._pool.connection() as db:
             rows = db.execute(

@@ -225,6 +225,22 @@ class SQLiteStore(Store):
                     raise StudyExists(study.name) from None
             raise
 
+    def delete_study(self, name: str) -> int | None:
+        with self._lock:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                if self._db.execute("SELECT 1 FROM studies WHERE name=?", (name,)).fetchone() is None:
+                    self._db.execute("ROLLBACK")
+                    return None
+                self._db.execute("DELETE FROM trajectories WHERE study=?", (name,))
+                trials = self._db.execute("DELETE FROM trials WHERE study=?", (name,)).rowcount
+                self._db.execute("DELETE FROM studies WHERE name=?", (name,))
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+            self._db.execute("COMMIT")
+            return trials
+
     def trials(self, study: str) -> list[TrialRecord]:
         with self._lock:
             rows = self._db.execute(
