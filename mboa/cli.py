@@ -16,10 +16,15 @@ import os
 import socket
 import sys
 
+from mboa import environment
+
 # The optimizer's matrices are small: a multithreaded BLAS only spins a second core for no gain (measured:
 # the same ask time with one thread, half the CPU). Set before numpy is imported; the environment wins.
 for _variable in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_variable, "1")
+
+
+LOG_LEVELS = ("critical", "error", "warning", "info", "debug", "trace")
 
 
 def _serve_arguments(parser: argparse.ArgumentParser) -> None:
@@ -27,7 +32,16 @@ def _serve_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("--storage", default=DEFAULT_STORAGE, help=f"store URL (default {DEFAULT_STORAGE})")
     parser.add_argument("--http", default="127.0.0.1:8080", metavar="HOST:PORT", help="where to serve HTTP")
-    parser.add_argument("--log-level", default="info")
+    parser.add_argument(
+        "--log-level",
+        default="info",
+        choices=LOG_LEVELS,
+        help="the server's log level (default info: a line per study created and per ask, tell and failed "
+        "trial, with study, trial, worker, seconds and beta)",
+    )
+    parser.add_argument(
+        "--access-log", action="store_true", help="also log every HTTP request (uvicorn's access log)"
+    )
     parser.add_argument(
         "--no-prefetch",
         action="store_true",
@@ -185,11 +199,10 @@ def _missing_paper_extra() -> str | None:
 
 
 def _authenticator(args: argparse.Namespace):
-    """The Authenticator of --token-file / $MBOA_TOKEN_FILE (raises ValueError for a bad file)."""
+    """The Authenticator of --token-file (or $MBOA_TOKEN_FILE; raises ValueError for a bad file)."""
     from mboa.service.auth import Authenticator
 
-    path = args.token_file or os.environ.get("MBOA_TOKEN_FILE") or None
-    return Authenticator.from_file(path) if path else Authenticator.open()
+    return Authenticator.from_file(args.token_file) if args.token_file else Authenticator.open()
 
 
 def _exposed(args: argparse.Namespace, host: str) -> list[str]:
@@ -204,6 +217,7 @@ def _exposed(args: argparse.Namespace, host: str) -> list[str]:
 
 def serve(args: argparse.Namespace) -> int:
     """HTTP and (unless --no-zenoh) Zenoh in one process, on one ``Studies``."""
+    logging.getLogger("mboa").setLevel("DEBUG" if args.log_level == "trace" else args.log_level.upper())
     host, _, port = args.http.rpartition(":")
     if not host or not port.isdigit() or not 0 < int(port) < 65536:
         print(f"mboa serve: --http must be HOST:PORT, got {args.http!r}", file=sys.stderr)
@@ -298,7 +312,9 @@ def serve(args: argparse.Namespace) -> int:
             super().handle_exit(sig, frame)
 
     app = create_app(studies, authenticator=authenticator, allowed_hosts=hosts)
-    config = uvicorn.Config(app, host=host.strip("[]"), port=int(port), log_level=args.log_level)
+    config = uvicorn.Config(
+        app, host=host.strip("[]"), port=int(port), log_level=args.log_level, access_log=args.access_log
+    )
     # Everything imported and loaded so far lives as long as the server: out of the cyclic collector's
     # reach, so that a full collection scans only what serving creates. Without this each one scanned the
     # ~90 000 objects of the imported libraries and held the GIL for 40-50 ms (measured), the /healthz p99.
@@ -376,7 +392,13 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     parser = argparse.ArgumentParser(prog="mboa", description=__doc__.splitlines()[0])
     commands = parser.add_subparsers(dest="command", required=True)
-    _serve_arguments(commands.add_parser("serve", help="run the optimization server"))
+    serve_parser = commands.add_parser(
+        "serve",
+        help="run the optimization server",
+        description="Run the optimization server. Every option --some-option may be given as the "
+        "environment variable MBOA_SOME_OPTION instead (docs/configuration.md); the command line wins.",
+    )
+    _serve_arguments(serve_parser)
     worker.add_arguments(commands.add_parser("worker", help="run a benchmark task as a rollout worker"))
     demo.add_arguments(commands.add_parser("demo", help="run a whole study and print a line per episode"))
     bench = commands.add_parser(
@@ -392,6 +414,13 @@ def main(argv: list[str] | None = None) -> int:
     _paper().add_arguments(paper_parser)
     store_copy.add_arguments(commands.add_parser("store", help="copy one store into another"))
     _token_arguments(commands.add_parser("token", help="make bearer tokens for --token-file"))
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["serve"]:
+        try:
+            argv = ["serve", *environment.arguments(serve_parser, argv[1:]), *argv[1:]]
+        except environment.BadVariable as error:
+            print(f"mboa serve: {error}", file=sys.stderr)
+            return 2
     args = parser.parse_args(argv)
     if args.command in ("serve", "demo", "bench"):
         message = _missing_server_extra(args.command) or (

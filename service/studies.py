@@ -329,6 +329,37 @@ def new_secret() -> str:
     return secrets.token_urlsafe(32)
 
 
+def log_trial(event: str, trial: TrialRecord) -> None:
+    """One INFO line for an ask (or add), a tell and the end of a trial: the study, the trial, its worker,
+    the seconds (an ask's compute time; a tell's episode, from the ask's reply to the tell) and the beta
+    (eq. 16) the theta was chosen with."""
+    if not log.isEnabledFor(logging.INFO):
+        return
+    info = json.loads(trial.info_json)
+    beta = info.get("beta")
+    beta = "-" if beta is None else f"{beta:.3g}"
+    if event == "tell":
+        seconds = (trial.completed_at or trial.created_at) - trial.created_at
+        detail = f"return={trial.value:.6g} length={trial.length}"
+    elif event == "ask":
+        seconds = info.get("seconds") or 0.0
+        detail = f"source={info.get('source')}" + (" prefetched" if info.get("prefetched") else "")
+    else:  # abandoned by its worker, or failed (lease, worker gone)
+        seconds = None
+        detail = f"reason={info.get('end_reason')!r}"
+    took = "" if seconds is None else f" seconds={seconds:.3f}"
+    log.info(
+        "%s study=%s trial=%d worker=%s%s beta=%s %s",
+        event if event in ("ask", "tell") else trial.state,
+        trial.study,
+        trial.id,
+        trial.worker_id,
+        took,
+        beta,
+        detail,
+    )
+
+
 def check_secret(trial: TrialRecord, secret: str | None) -> None:
     """Raise Forbidden unless ``secret`` is the trial's (compared in constant time). A trial stored before
     trials had secrets has none, and takes any."""
@@ -545,6 +576,7 @@ class Studies:
                 raise Conflict(f"a study named {spec.name!r} exists in the store") from None
             state = StudyState(spec, now, Optimizer(spec), reload=self._reader(spec.name))
             self._studies[spec.name] = state
+            log.info("create study=%s algorithm=%s params=%d", spec.name, spec.algorithm, spec.n_params)
             return state, True
 
     def get(self, name: str) -> StudyState:
@@ -814,6 +846,7 @@ class Studies:
             if isinstance(answer, BaseException):
                 pending.future.set_exception(answer)
             else:
+                log_trial("ask", answer)
                 pending.future.set_result(answer)
 
     def _commit(
@@ -946,6 +979,7 @@ class Studies:
             if request_id is not None:
                 with state.queue_lock:
                     state.requests[request_id] = trial_id
+            log_trial("ask", trial)
             return trial
 
     # -- requests of a trial's worker ---------------------------------------------------------------------
@@ -1051,6 +1085,7 @@ class Studies:
                 state.optimizer.tell(trial_id, completed.value, episode)
             state.version += 1
             self._start_prefetch(state)
+            log_trial("tell", completed)
             return completed, False
 
     def heartbeat(
@@ -1126,6 +1161,7 @@ class Studies:
         self.store.update_trial(trial)
         state.optimizer.abandon(trial.id, requeue=True)
         state.version += 1
+        log_trial("end", trial)
 
     # -- suggestions computed ahead ------------------------------------------------------------------------
     def _batch_committed(self, state: StudyState) -> None:
