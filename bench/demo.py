@@ -240,15 +240,15 @@ def run_with_workers(
     return record
 
 
-def _print_line(record: DemoRecord) -> None:
+def _print_line(record: DemoRecord, write=print) -> None:
+    """The table's line of the last episode, through ``write`` (a progress bar's, which keeps the bar below)."""
     i = len(record.returns) - 1
     beta = "-" if record.beta[i] is None else f"{record.beta[i]:.3f}"
     ask = "-" if record.ask_seconds[i] is None else f"{record.ask_seconds[i]:.3f}"
     best = max(record.returns)
-    print(
+    write(
         f"{i + 1:>7} {record.trials[i]:>6} {record.returns[i]:>10.1f} {record.lengths[i]:>7} {best:>10.1f} "
-        f"{beta:>6} {ask:>8}",
-        flush=True,
+        f"{beta:>6} {ask:>8}"
     )
 
 
@@ -273,8 +273,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
     started = time.monotonic()
-    on_episode = None
+    # A bar of episodes on stderr, only on a terminal (disable=None); the table's lines go above it.
+    bar = tqdm(total=args.episodes, unit="episode", desc=f"{args.task} {args.algorithm}", disable=None)
+    show = None
     if not args.json:
         mode = (
             "in-process"
@@ -285,13 +289,24 @@ def main(args: argparse.Namespace) -> int:
         print(
             f"{'episode':>7} {'trial':>6} {'return':>10} {'length':>7} {'best':>10} {'beta':>6} {'ask [s]':>8}"
         )
-        on_episode = _print_line
-    if args.workers == 0:
-        record = run_in_process(args.task, args.episodes, args.seed, args.algorithm, on_episode)
-    else:
-        record = run_with_workers(
-            args.task, args.episodes, args.seed, args.algorithm, args.workers, on_episode, args.transport
-        )
+        show = _print_line
+
+    def on_episode(record: DemoRecord) -> None:
+        if show is not None:
+            show(record, bar.write)
+            sys.stdout.flush()
+        bar.set_postfix(best=f"{record.best:.1f}", refresh=False)
+        bar.update(1)
+
+    try:
+        if args.workers == 0:
+            record = run_in_process(args.task, args.episodes, args.seed, args.algorithm, on_episode)
+        else:
+            record = run_with_workers(
+                args.task, args.episodes, args.seed, args.algorithm, args.workers, on_episode, args.transport
+            )
+    finally:
+        bar.close()
     if args.json:
         print(json.dumps(record.as_json()))
         return 0
