@@ -5,6 +5,7 @@ as ``tcp/127.0.0.1:7447``; both hand out the same :class:`Study`.
 """
 
 from mboa.client.http import Client
+from mboa.client.plot import plot_study  # matplotlib is imported only when it draws (mboa[plot])
 from mboa.client.policies import Policy
 from mboa.client.schema import StudySpec, Trajectory, Trial
 from mboa.client.study import (
@@ -33,6 +34,7 @@ __all__ = [
     "Trial",
     "ZenohClient",
     "connect",
+    "plot_study",
     "run_episode",
     "run_worker",
 ]

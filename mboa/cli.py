@@ -386,6 +386,7 @@ def _paper_doc() -> str:
 
 def main(argv: list[str] | None = None) -> int:
     from mboa.bench import demo
+    from mboa.client import study_command
     from mboa.service.store import copy as store_copy
     from mboa.sims import worker
 
@@ -414,6 +415,9 @@ def main(argv: list[str] | None = None) -> int:
     _paper().add_arguments(paper_parser)
     store_copy.add_arguments(commands.add_parser("store", help="copy one store into another"))
     _token_arguments(commands.add_parser("token", help="make bearer tokens for --token-file"))
+    study_command.add_arguments(
+        commands.add_parser("study", help="create, list, show, export, plot and delete studies")
+    )
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["serve"]:
         try:
@@ -436,6 +440,7 @@ def main(argv: list[str] | None = None) -> int:
         "bench": lambda a: _paper().main(a),
         "store": store_copy.main,
         "token": token,
+        "study": study_command.main,
     }
     return handlers[args.command](args)
 
