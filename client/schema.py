@@ -47,15 +47,58 @@ class PolicySpec(_Strict):
     phi is evaluated on the scaled observation s / observation_scale; features may use ``s`` terms only.
     """
 
-    family: Literal["linear_gaussian", "logistic"]
-    observation_size: int = Field(ge=1, le=1024)
-    observation_scale: tuple[PositiveFloat, ...] | None = None
-    features: tuple[str, ...] = Field(min_length=1, max_length=256)
-    gain: PositiveFloat = 1.0
-    action_low: tuple[FiniteFloat, ...] | None = None
-    action_high: tuple[FiniteFloat, ...] | None = None
-    noise_std: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
-    action_values: tuple[tuple[FiniteFloat, FiniteFloat], ...] | None = None
+    family: Literal["linear_gaussian", "logistic"] = Field(
+        description="linear_gaussian: a_k = clip(gain * theta_k . phi(s) + noise_std * eps, action_low_k, "
+        "action_high_k), eps ~ N(0, 1) (eq. 19), a continuous action; logistic: a_k = action_values_k[1] "
+        "with probability sigmoid(gain * theta_k . phi(s)), else action_values_k[0], one of two actions per "
+        "dimension. theta_k is the k-th block of len(features) parameters of theta"
+    )
+    observation_size: int = Field(
+        ge=1,
+        le=1024,
+        description="S, the number of values in one observation (one row of a trajectory's states), 1 to 1024",
+    )
+    observation_scale: tuple[PositiveFloat, ...] | None = Field(
+        default=None,
+        description="S positive divisors: the features phi are evaluated on s / observation_scale, so each "
+        "parameter matters about as much (scale each value by its typical range); only the policy scales, "
+        "the trajectories hold the raw observations. Default: 1 for every value",
+    )
+    features: tuple[str, ...] = Field(
+        min_length=1,
+        max_length=256,
+        description="phi(s), 1 to 256 strings of the feature vocabulary on s terms only (e.g. '1', 's[0]', "
+        "'s[0]*s[1]', 'sin(s[2])', '|s[1]|'); theta holds one block of len(features) parameters per action "
+        "dimension, so d = action dimensions x len(features)",
+    )
+    gain: PositiveFloat = Field(
+        default=1.0,
+        description="a positive multiplier of theta_k . phi(s): the mean action (linear_gaussian, in action "
+        "units) or the logit (logistic) where theta_k . phi(s) = 1. theta lies in [-1, 1]^d, so the gain "
+        "sets how decisive the policies of the search box can be. Default 1",
+    )
+    action_low: tuple[FiniteFloat, ...] | None = Field(
+        default=None,
+        description="linear_gaussian only, and required there: the lowest value of each of the A action "
+        "dimensions; an action is clipped into [action_low, action_high] (the clip of eq. 19)",
+    )
+    action_high: tuple[FiniteFloat, ...] | None = Field(
+        default=None,
+        description="linear_gaussian only, and required there: the highest value of each action dimension, "
+        "each above its action_low; as many entries as action_low",
+    )
+    noise_std: Annotated[float, Field(ge=0, allow_inf_nan=False)] = Field(
+        default=0.0,
+        description="linear_gaussian: the standard deviation of the Gaussian exploration noise eps of eq. 19, "
+        "in action units, added before the clip; the model rollouts (eq. 11) act with the same noise, so a "
+        "worker should too. 0 (default): a deterministic policy. The logistic family ignores it",
+    )
+    action_values: tuple[tuple[FiniteFloat, FiniteFloat], ...] | None = Field(
+        default=None,
+        description="logistic only, and required there: per action dimension the pair [low, high] of its two "
+        "actions; high is taken with probability sigmoid(gain * theta_k . phi(s)), else low (e.g. [[0, 1]] "
+        "for Gymnasium's Discrete(2))",
+    )
 
     @model_validator(mode="after")
     def _check(self) -> PolicySpec:
@@ -114,13 +157,39 @@ class TerminationRule(_Strict):
     ``reward_features`` it is the constant ``reward``.
     """
 
-    feature: str | tuple[str, ...]
-    weights: tuple[FiniteFloat, ...] | None = None
-    above: FiniteFloat | None = None
-    below: FiniteFloat | None = None
-    reward: FiniteFloat = 0.0
-    reward_features: tuple[str, ...] = Field(default=(), max_length=64)
-    reward_weights: tuple[FiniteFloat, ...] = Field(default=(), max_length=64)
+    feature: str | tuple[str, ...] = Field(
+        description="the value tested on the reached state of each step: one feature written on s (which "
+        "here is the reached state), e.g. '|s[2]|', or a list of features summed with weights"
+    )
+    weights: tuple[FiniteFloat, ...] | None = Field(
+        default=None,
+        description="one weight per feature of a list (required there); a single feature takes at most one, "
+        "default 1",
+    )
+    above: FiniteFloat | None = Field(
+        default=None,
+        description="the episode ends on the step whose reached state has value > above; give exactly one "
+        "of above and below",
+    )
+    below: FiniteFloat | None = Field(
+        default=None,
+        description="the episode ends on the step whose reached state has value < below; give exactly one "
+        "of above and below",
+    )
+    reward: FiniteFloat = Field(
+        default=0.0,
+        description="the reward of the step this rule ends (its constant part), in place of the reward "
+        "model's prediction; the environment must give the same. Default 0",
+    )
+    reward_features: tuple[str, ...] = Field(
+        default=(),
+        max_length=64,
+        description="features of the reached state (written on s) whose weighted sum is added to reward on "
+        "the ending step; at most 64, default none (the constant reward)",
+    )
+    reward_weights: tuple[FiniteFloat, ...] = Field(
+        default=(), max_length=64, description="one weight per entry of reward_features"
+    )
 
     @model_validator(mode="after")
     def _one_bound(self) -> TerminationRule:
@@ -159,9 +228,19 @@ class PeriodicDimension(_Strict):
     features see the wrapped value.
     """
 
-    dimension: int = Field(ge=0, le=1023)
-    period: PositiveFloat
-    low: FiniteFloat | None = None
+    dimension: int = Field(
+        ge=0,
+        le=1023,
+        description="the state dimension that is an angle: an index into the observation, from 0",
+    )
+    period: PositiveFloat = Field(
+        description="its period, positive and finite, in the state's units (6.283185307179586 for radians)"
+    )
+    low: FiniteFloat | None = Field(
+        default=None,
+        description="where its range starts: a rollout wraps it into [low, low + period) after each step. "
+        "Default -period/2, so [-period/2, period/2); 0 for an angle reported in [0, 2 pi)",
+    )
 
     @property
     def range_low(self) -> float:
@@ -177,11 +256,29 @@ class StateBound(_Strict):
     "stop_at_low": [1]}``. They are declared, never executed.
     """
 
-    dimension: int = Field(ge=0, le=1023)
-    low: FiniteFloat | None = None
-    high: FiniteFloat | None = None
-    stop_at_low: tuple[Annotated[int, Field(ge=0, le=1023)], ...] = Field(default=(), max_length=1024)
-    stop_at_high: tuple[Annotated[int, Field(ge=0, le=1023)], ...] = Field(default=(), max_length=1024)
+    dimension: int = Field(
+        ge=0, le=1023, description="the state dimension the environment clips: an index into the observation"
+    )
+    low: FiniteFloat | None = Field(
+        default=None,
+        description="its lower limit, in the state's units; absent or null: unbounded below. A rollout clips "
+        "the dimension into [low, high] after each step, and the transition fit leaves out the steps that "
+        "ended on a bound",
+    )
+    high: FiniteFloat | None = Field(
+        default=None, description="its upper limit, above low; absent or null: unbounded above"
+    )
+    stop_at_low: tuple[Annotated[int, Field(ge=0, le=1023)], ...] = Field(
+        default=(),
+        max_length=1024,
+        description="the dimensions set to 0 on a step that takes this dimension below low (it is clipped "
+        "there), e.g. [1] for the velocity at mountain car's wall; each one's range must hold 0",
+    )
+    stop_at_high: tuple[Annotated[int, Field(ge=0, le=1023)], ...] = Field(
+        default=(),
+        max_length=1024,
+        description="the dimensions set to 0 on a step that takes this dimension above high",
+    )
 
     @model_validator(mode="after")
     def _check(self) -> StateBound:
@@ -213,15 +310,64 @@ class ModelSpec(_Strict):
     never leaves the declared box.
     """
 
-    transition_features: tuple[str, ...] = Field(min_length=1, max_length=256)
-    reward_features: tuple[str, ...] = Field(min_length=1, max_length=256)
-    termination: tuple[TerminationRule, ...] = Field(default=(), max_length=64)
-    horizon: int = Field(ge=1, le=100_000)
-    horizon_reward: FiniteFloat = 0.0
-    rollouts: int = Field(default=10, ge=1, le=10_000)
-    ridge: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 1e-6
-    periodic: tuple[PeriodicDimension, ...] = Field(default=(), max_length=1024)
-    bounds: tuple[StateBound, ...] = Field(default=(), max_length=1024)
+    transition_features: tuple[str, ...] = Field(
+        min_length=1,
+        max_length=256,
+        description="f(s, a) of eq. 18, 1 to 256 features of s and a terms: s'_i = s_i + w_i . f(s, a), one "
+        "linear model per state dimension, fitted on every stored step",
+    )
+    reward_features: tuple[str, ...] = Field(
+        min_length=1,
+        max_length=256,
+        description="g(s, a, s') of eq. 18, 1 to 256 features of s, a, s' and ds terms: r = w_r . g(s, a, "
+        "s'), fitted on the stored steps that did not end the episode by a termination rule",
+    )
+    termination: tuple[TerminationRule, ...] = Field(
+        default=(),
+        max_length=64,
+        description="how an episode ends before the horizon: a model rollout ends on the step whose reached "
+        "state fires a rule, with the first such rule's reward; at most 64, default none (episodes end at "
+        "the horizon)",
+    )
+    horizon: int = Field(
+        ge=1,
+        le=100_000,
+        description="T, the most steps of an episode, 1 to 100 000: a model rollout (eq. 11) runs at most "
+        "this many steps, and a told trajectory may have no more",
+    )
+    horizon_reward: FiniteFloat = Field(
+        default=0.0,
+        description="the reward added at the horizon: on an episode that reaches the horizon without a "
+        "termination rule ending it, the worker adds it to the last step's reward (and so to the return); "
+        "the fit takes it off that step before fitting the reward model (eq. 18), and a rollout that reaches "
+        "the horizon adds it. Default 0",
+    )
+    rollouts: int = Field(
+        default=10,
+        ge=1,
+        le=10_000,
+        description="N, the number of Monte-Carlo model rollouts per theta for m(theta) of eq. 11, each "
+        "starting from an observed first state drawn at random, with the same start states and policy noise "
+        "for every theta of an ask (common random numbers); an ask's cost grows with it. Default 10",
+    )
+    ridge: Annotated[float, Field(ge=0, allow_inf_nan=False)] = Field(
+        default=1e-6,
+        description="the ridge of the least-squares model fit (eq. 18), argmin_w |F w - y|^2 + ridge |w|^2, "
+        "for the transition and the reward models: it keeps the first episodes' fits, with fewer steps than "
+        "features, well posed. 0 is ordinary least squares. Default 1e-6",
+    )
+    periodic: tuple[PeriodicDimension, ...] = Field(
+        default=(),
+        max_length=1024,
+        description="the state dimensions that are angles: their change is fitted wrapped into [-period/2, "
+        "period/2) and a rollout wraps them after each step. Default none",
+    )
+    bounds: tuple[StateBound, ...] = Field(
+        default=(),
+        max_length=1024,
+        description="the limits the environment clips the state to: a rollout clips (and stops) after each "
+        "step, after the wrap of periodic dimensions. Default none",
+    )
 
     @model_validator(mode="after")
     def _state_space(self) -> ModelSpec:
@@ -283,8 +429,18 @@ class GPSpec(_Strict):
     uses the values given here (variances in return units squared).
     """
 
-    kernel: Literal["se", "se_ard"] = "se"
-    fit: Literal["marginal_likelihood", "fixed"] = "marginal_likelihood"
+    kernel: Literal["se", "se_ard"] = Field(
+        default="se",
+        description="se (default): the squared-exponential kernel of eq. 17 with one length scale l, k(a, b) "
+        "= signal_variance * exp(-|a - b|^2 / (2 l^2)); se_ard: one length scale per parameter",
+    )
+    fit: Literal["marginal_likelihood", "fixed"] = Field(
+        default="marginal_likelihood",
+        description="marginal_likelihood (default): signal variance, length scale(s) and noise variance "
+        "maximize the log marginal likelihood of eq. 15 (for MBOA at beta of eq. 16), from restarts starting "
+        "points; fixed: the values signal_variance, length_scale and noise_variance given here, all three "
+        "required",
+    )
     restarts: int | None = Field(
         default=None,
         ge=1,
@@ -292,9 +448,19 @@ class GPSpec(_Strict):
         description="starting points of the marginal-likelihood fit; default: 5 below 50 completed trials, "
         "2 below 100, 1 from 100 on",
     )
-    signal_variance: PositiveFloat | None = None
-    length_scale: PositiveFloat | tuple[PositiveFloat, ...] | None = None
-    noise_variance: PositiveFloat | None = None
+    signal_variance: PositiveFloat | None = Field(
+        default=None,
+        description="fit='fixed' only: the kernel's signal variance, in return units squared",
+    )
+    length_scale: PositiveFloat | tuple[PositiveFloat, ...] | None = Field(
+        default=None,
+        description="fit='fixed' only: the length scale in units of theta (the search box is 2 wide per "
+        "parameter); se takes one, se_ard one per parameter or one for all",
+    )
+    noise_variance: PositiveFloat | None = Field(
+        default=None,
+        description="fit='fixed' only: the variance of a return around eta(theta), in return units squared",
+    )
 
     @model_validator(mode="after")
     def _fixed_values(self) -> GPSpec:
@@ -307,10 +473,29 @@ class AcquisitionSpec(_Strict):
     """Expected improvement (eq. 5-6), in log form by default, maximized by DIRECT over [-1, 1]^d, then
     polished locally by L-BFGS-B (service/optimizer/polish.py) unless ``polish`` is false."""
 
-    kind: Literal["log_ei", "ei"] = "log_ei"
-    optimizer: Literal["direct"] = "direct"
-    budget: int = Field(default=400, ge=1, le=100_000)
-    locally_biased: bool = False
+    kind: Literal["log_ei", "ei"] = Field(
+        default="log_ei",
+        description="log_ei (default): the logarithm of expected improvement (eq. 5-6), which stays "
+        "informative where expected improvement underflows to 0; ei: expected improvement itself",
+    )
+    optimizer: Literal["direct"] = Field(
+        default="direct",
+        description="how the acquisition is maximized over [-1, 1]^d: DIRECT (paper section 4.1), the only "
+        "choice",
+    )
+    budget: int = Field(
+        default=400,
+        ge=1,
+        le=100_000,
+        description="DIRECT's evaluation budget, in points of the acquisition (for MBOA each point costs the "
+        "N model rollouts of eq. 11): 90% in a search shared by the asks between two tells, the rest in each "
+        "ask's own (all of it in each ask where the budget is too small to split). Default 400",
+    )
+    locally_biased: bool = Field(
+        default=False,
+        description="true: DIRECT-L (Gablonsky and Kelley), which divides the best rectangles more eagerly; "
+        "false (default): the original DIRECT of Jones, Perttunen and Stuckman",
+    )
     polish: bool = Field(
         default=True,
         description="after DIRECT, polish the acquisition by L-BFGS-B from DIRECT's best 3 distinct points "
@@ -329,24 +514,73 @@ class AcquisitionSpec(_Strict):
 class InitialDesign(_Strict):
     """How many uniformly random thetas start a study, before expected improvement takes over."""
 
-    n_random: int = Field(default=1, ge=1, le=1000)
+    n_random: int = Field(
+        default=1,
+        ge=1,
+        le=1000,
+        description="the number of thetas drawn uniformly from [-1, 1]^d (from the study's seed): an ask is "
+        "random while fewer than n_random trials are complete or running (and while none is complete). "
+        "Default 1",
+    )
 
 
 class StudySpec(_Strict):
     """Everything a study is: created once, validated, never changed."""
 
-    name: str = Field(pattern=STUDY_NAME_PATTERN)
-    algorithm: Literal["mboa", "boa"] = "mboa"
-    seed: int = Field(default=0, ge=0, le=2**63 - 1)
-    policy: PolicySpec
-    model: ModelSpec | None = None
-    gp: GPSpec = GPSpec()
-    acquisition: AcquisitionSpec = AcquisitionSpec()
-    initial_design: InitialDesign = InitialDesign()
-    max_trials: int | None = Field(default=None, ge=1, le=1_000_000)
-    # The longest episode a study without a model section accepts (with one, the model's horizon).
-    max_episode_steps: int | None = Field(default=None, ge=1, le=100_000)
-    description: str = Field(default="", max_length=4096)
+    name: str = Field(
+        pattern=STUDY_NAME_PATTERN,
+        description="the study's name, its key in every path (/v1/studies/{name}): 1 to 64 lowercase letters, "
+        "digits, '_' and '-', starting with a letter or a digit",
+    )
+    algorithm: Literal["mboa", "boa"] = Field(
+        default="mboa",
+        description="mboa (default, Algorithm 2): the GP's prior mean is beta * m(theta), the return of theta "
+        "under the learned models (eq. 11, 14-16), which needs the model section; boa (Algorithm 1): a zero "
+        "prior mean, no model",
+    )
+    seed: int = Field(
+        default=0,
+        ge=0,
+        le=2**63 - 1,
+        description="the seed of the optimizer's random numbers: the initial design's random thetas and, "
+        "for each number of completed trials, the model rollouts' start states and policy noise (eq. 11) and "
+        "the GP fit's starting points. Not the episodes': each worker draws its own. 0 to 2^63 - 1, default 0",
+    )
+    policy: PolicySpec = Field(
+        description="the parametric policy family; the study searches its parameters theta in [-1, 1]^d"
+    )
+    model: ModelSpec | None = Field(
+        default=None,
+        description="the learned models (eq. 18) and the model rollouts (eq. 11) of MBOA: required for "
+        "mboa; boa does not search with it. With one, model.horizon bounds the episodes",
+    )
+    gp: GPSpec = Field(default=GPSpec(), description="the Gaussian process over the returns (eq. 12-17)")
+    acquisition: AcquisitionSpec = Field(
+        default=AcquisitionSpec(),
+        description="expected improvement (eq. 5-6) and how it is maximized over [-1, 1]^d",
+    )
+    initial_design: InitialDesign = Field(
+        default=InitialDesign(), description="the uniformly random thetas that start the study"
+    )
+    max_trials: int | None = Field(
+        default=None,
+        ge=1,
+        le=1_000_000,
+        description="the most trials: once this many are complete or running, an ask is refused (409 "
+        "study_finished), and the study is finished once this many are complete. Default none: no limit",
+    )
+    max_episode_steps: int | None = Field(
+        default=None,
+        ge=1,
+        le=100_000,
+        description="the most steps a told trajectory of a study without a model section may have (default "
+        "10 000); a study with a model section leaves it out, since model.horizon bounds its episodes",
+    )
+    description: str = Field(
+        default="",
+        max_length=4096,
+        description="free text for people, up to 4096 characters; never interpreted",
+    )
 
     @model_validator(mode="after")
     def _check(self) -> StudySpec:
@@ -406,10 +640,24 @@ class Trajectory(_Strict):
     (or was cut short, e.g. by a robot's operator).
     """
 
-    states: list[list[FiniteFloat]]
-    actions: list[list[FiniteFloat]]
-    rewards: list[FiniteFloat]
-    terminated: bool
+    states: list[list[FiniteFloat]] = Field(
+        description="T + 1 rows of S values: the raw observations (not scaled by observation_scale, not "
+        "wrapped, not clipped), the one the episode started from, then the one each step reached, the state "
+        "that ended the episode included as the last row"
+    )
+    actions: list[list[FiniteFloat]] = Field(
+        description="T rows of A values: the action applied at each step, as the environment took it (e.g. "
+        "cast and clipped to its action space)"
+    )
+    rewards: list[FiniteFloat] = Field(
+        description="T rewards, one per step; the last holds everything the last step earned, the horizon "
+        "reward included on an episode that reached the horizon. The told return is their undiscounted sum"
+    )
+    terminated: bool = Field(
+        description="true when the episode ended by a termination rule on its last step (Gymnasium's "
+        "terminated): that step is left out of the reward model's fit. False when it reached the horizon "
+        "(its horizon reward is taken off the last reward before the fit) or was cut short"
+    )
 
     @model_validator(mode="after")
     def _shapes(self) -> Trajectory:
@@ -589,7 +837,10 @@ class AskRequest(_Strict):
         default="anonymous", pattern=WORKER_ID_PATTERN, description="who runs the trial (its lease holder)"
     )
     lease_seconds: Annotated[float, Field(ge=MIN_LEASE_SECONDS, le=86_400, allow_inf_nan=False)] = Field(
-        default=60.0, description="how long the trial stays running without a heartbeat or a tell"
+        default=60.0,
+        description="seconds the trial stays running without a heartbeat or a tell, 2 to 86 400, default 60: "
+        "a heartbeat extends it by as much from when it arrives; once it runs out the trial is failed and "
+        "its theta asked again (a late tell is still kept)",
     )
     request_id: str | None = Field(
         default=None,
@@ -602,14 +853,26 @@ class AskRequest(_Strict):
 class AddTrialRequest(AskRequest):
     """A trial with a theta of the user's choosing."""
 
-    theta: list[FiniteFloat] = Field(min_length=1, max_length=65_536)
+    theta: list[FiniteFloat] = Field(
+        min_length=1,
+        max_length=65_536,
+        description="the policy parameters to run: d values (the study's n_params), each in [-1, 1]",
+    )
 
 
 class TellRequest(_Strict):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, populate_by_name=True)
 
-    return_: FiniteFloat = Field(alias="return")
-    trajectory: Trajectory | None = None
+    return_: FiniteFloat = Field(
+        alias="return",
+        description="the episode's return: the undiscounted sum of the trajectory's rewards (checked, to "
+        "float32 rounding; otherwise 422 and nothing is stored)",
+    )
+    trajectory: Trajectory | None = Field(
+        default=None,
+        description="the whole episode: required by an mboa study (its models are fitted on it), optional "
+        "for boa",
+    )
     secret: str | None = Field(default=None, max_length=256, description=SECRET_DESCRIPTION)
 
 
@@ -618,7 +881,11 @@ class HeartbeatRequest(_Strict):
 
 
 class FailRequest(_Strict):
-    reason: str = Field(default="", max_length=4096)
+    reason: str = Field(
+        default="",
+        max_length=4096,
+        description="why the worker gives the trial up, stored with it (up to 4096 characters)",
+    )
     secret: str | None = Field(default=None, max_length=256, description=SECRET_DESCRIPTION)
 
 
@@ -627,28 +894,74 @@ class Trial(_Strict):
 
     model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
 
-    id: int
-    study: str
-    theta: list[float]
-    state: TrialState
-    worker_id: str | None = None
-    lease_deadline: float | None = None
-    return_: float | None = Field(default=None, alias="return")
-    length: int | None = None
-    terminated: bool | None = None
-    created_at: float
-    completed_at: float | None = None
-    requeued_from: int | None = None
-    beta: float | None = None
-    # At ask time (acquisition only): m(theta) of eq. 11, and the GP's posterior mean and sd (eq. 12-13).
-    model_mean: float | None = None
-    predicted_mean: float | None = None
-    predicted_sd: float | None = None
-    ask_seconds: float | None = None  # the optimizer's compute time for this theta
-    prefetched: bool | None = None  # computed in the background after the last tell, before this ask
-    source: str | None = None  # "initial", "random", "requeued", "acquisition" or "user"
-    # Only in the reply to the ask (or add) that created the trial: what its tell, heartbeat and fail need.
-    secret: str | None = None
+    id: int = Field(description="the trial's number in its study, from 0")
+    study: str = Field(description="the study's name")
+    theta: list[float] = Field(description="the policy parameters to run: d values in [-1, 1]")
+    state: TrialState = Field(
+        description="running: handed out, its lease running; complete: told; failed: its lease ran out or "
+        "its worker is gone (its theta is asked again; a late tell is still kept); abandoned: its worker "
+        "gave it up (fail)"
+    )
+    worker_id: str | None = Field(default=None, description="the worker_id of the ask that created it")
+    lease_deadline: float | None = Field(
+        default=None,
+        description="while running: when its lease runs out, in seconds since the Unix epoch by the server's "
+        "clock; a heartbeat or the tell must arrive before. Null otherwise",
+    )
+    return_: float | None = Field(
+        default=None, alias="return", description="the told return; null until complete"
+    )
+    length: int | None = Field(
+        default=None, description="the told trajectory's number of steps T; null without one"
+    )
+    terminated: bool | None = Field(
+        default=None, description="the told trajectory's terminated flag; null without one"
+    )
+    created_at: float = Field(description="when the ask created it, in seconds since the Unix epoch")
+    completed_at: float | None = Field(
+        default=None, description="when its tell was stored, in seconds since the Unix epoch; null until then"
+    )
+    requeued_from: int | None = Field(
+        default=None, description="the id of the failed or abandoned trial whose theta this one runs again"
+    )
+    beta: float | None = Field(
+        default=None,
+        description="beta of eq. 16 at this trial's ask: the weight of m(theta) in the GP's prior mean, "
+        "clipped to [0, 1]; null where the ask fitted none (the initial design, a requeued theta, BOA)",
+    )
+    model_mean: float | None = Field(
+        default=None,
+        description="m(theta) of eq. 11 at ask time, the models' expected return of theta (MBOA acquisitions "
+        "only), in return units",
+    )
+    predicted_mean: float | None = Field(
+        default=None,
+        description="the GP's posterior mean of the return at theta at ask time (eq. 12), in return units; "
+        "acquisitions only",
+    )
+    predicted_sd: float | None = Field(
+        default=None,
+        description="the GP's posterior standard deviation at theta at ask time (eq. 13), in return units; "
+        "acquisitions only",
+    )
+    ask_seconds: float | None = Field(
+        default=None, description="the optimizer's compute time for this theta, in seconds"
+    )
+    prefetched: bool | None = Field(
+        default=None,
+        description="true when this theta was computed in the background after the last tell, before the "
+        "ask arrived",
+    )
+    source: str | None = Field(
+        default=None,
+        description="where theta came from: initial (the initial design), random (no trial complete yet), "
+        "requeued (a failed or abandoned trial's), acquisition (expected improvement) or user (added)",
+    )
+    secret: str | None = Field(
+        default=None,
+        description="only in the reply to the ask (or add) that created the trial: what its tell, heartbeat "
+        "and fail must carry",
+    )
 
     @field_validator("theta")
     @classmethod
@@ -663,24 +976,28 @@ class ErrorBody(BaseModel):
     one of bad_request, unauthorized, forbidden, not_found, conflict, study_finished, too_large,
     unsupported_media_type, invalid, too_many_requests, internal."""
 
-    detail: str | list[dict]
-    code: str
+    detail: str | list[dict] = Field(
+        description="what was wrong, in a sentence; for 422, a list of {loc, msg, type}"
+    )
+    code: str = Field(description="the kind of error, one of the codes above")
 
 
 class StudySummary(_Strict):
-    name: str
-    algorithm: str
-    n_params: int
-    n_trials: int
-    n_complete: int
-    n_running: int
-    best_return: float | None
-    created_at: float
-    finished: bool
+    name: str = Field(description="the study's name")
+    algorithm: str = Field(description="mboa or boa")
+    n_params: int = Field(description="d, the number of policy parameters: the search box is [-1, 1]^d")
+    n_trials: int = Field(description="every trial of the study (asked or added), in any state")
+    n_complete: int = Field(description="the trials told")
+    n_running: int = Field(description="the trials handed out and neither told nor failed")
+    best_return: float | None = Field(
+        description="the highest return of a complete trial; null while none is complete"
+    )
+    created_at: float = Field(description="when the study was created, in seconds since the Unix epoch")
+    finished: bool = Field(description="true once max_trials trials are complete")
 
 
 class StudyView(StudySummary):
-    spec: StudySpec
+    spec: StudySpec = Field(description="the study's specification, as created")
 
 
 # beta (eq. 16) below LOW_BETA for LOW_BETA_ASKS asks in a row: the model is not being used (the diagnostics'
