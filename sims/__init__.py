@@ -2,7 +2,9 @@
 
 Each task module defines ``<Task>Batch`` (the one simulator, a batch of episodes), ``<Task>Env`` (the same
 simulator with the Gymnasium ``Env`` API, a batch of one) and ``preset(name, algorithm, seed, **overrides)``
-(its StudySpec: policy family and linear model features).
+(its StudySpec: policy family and linear model features). Importing the package registers the four Envs
+with Gymnasium as ``mboa/CartPole-v0``, ``mboa/MountainCar-v0``, ``mboa/Arm3Link-v0`` and ``mboa/Acrobot-v0``
+(``mboa.sims.registration``).
 """
 
 from __future__ import annotations
@@ -39,3 +41,11 @@ def get_task(name: str) -> Task:
     module_name, env_name = TASKS[name]
     module = importlib.import_module(module_name)
     return Task(name, getattr(module, env_name), module.preset)
+
+
+# The tasks as Gymnasium ids (gymnasium.make("mboa/CartPole-v0"), ...): registered on import, since
+# Gymnasium 1.x loads no plugins (sims/registration.py).
+from mboa.sims.registration import GYM_IDS as GYM_IDS  # noqa: E402
+from mboa.sims.registration import register_envs  # noqa: E402
+
+register_envs()
