@@ -5,7 +5,7 @@ the task's preset study, runs ``mboa worker --processes 2`` against it, and once
 complete (the workers still running) photographs /dashboard/{study} in headless Chromium: Debian's
 ``chromium`` driven by Playwright (the ``test`` extra), never a browser Playwright downloads.
 
-    python -m mboa.bench.dashboard_screenshot [--task cartpole] [--trials 18] [--out docs/dashboard.png]
+    python -m mboa.bench.dashboard_screenshot [--task mountain_car] [--trials 18] [--out docs/dashboard.png]
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ def healthy(url: str) -> bool:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
-        "--task", choices=tasks(), default="cartpole", help="the preset study (default cartpole)"
+        "--task", choices=tasks(), default="mountain_car", help="the preset study (default mountain_car)"
     )
     parser.add_argument(
         "--trials", type=int, default=18, help="complete trials before the picture (default 18)"
