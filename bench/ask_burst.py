@@ -47,6 +47,7 @@ from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
 
 from mboa.bench.results import write_result  # noqa: E402
 from mboa.client.policies import Policy  # noqa: E402
@@ -130,8 +131,9 @@ def measure_burst(
     return {"answered_at": answered_at, "slowest": max(answered_at), "trials": trials, "reads": latencies}
 
 
-def build_study(path: Path, n_complete: int, seed: int) -> None:
-    """A real MBOA cart-pole study with ``n_complete`` complete trials and one running, in ``path``."""
+def build_study(path: Path, n_complete: int, seed: int, bar: tqdm | None = None) -> None:
+    """A real MBOA cart-pole study with ``n_complete`` complete trials and one running, in ``path``; ``bar``,
+    if given, is advanced by one after each tell."""
     studies = Studies(open_store(f"sqlite:///{path}"), prefetch=False)
     spec = preset(name=STUDY, seed=seed)
     studies.create(spec)
@@ -140,6 +142,8 @@ def build_study(path: Path, n_complete: int, seed: int) -> None:
         trial = studies.ask(STUDY, worker_id="history")
         ret, trajectory = run_episode(env, policy, trial.theta, rng, spec.model.horizon)
         studies.tell(STUDY, trial.id, ret, trajectory, secret=json.loads(trial.info_json)["secret"])
+        if bar is not None:
+            bar.update()
     studies.ask(STUDY, worker_id="busy", lease_seconds=3600.0)
     studies.close()
 
@@ -163,8 +167,19 @@ def later_asks(trials) -> list:
     return [t for t in trials if json.loads(t.info_json)["timings"].get("gp_fit", 0.0) == 0.0]
 
 
-def run(base: Path, workdir: Path, n_workers: int, repeats: int) -> dict:
-    """(a)-(d) on copies of the study in ``base``."""
+def asks_of_run(n_workers: int, repeats: int) -> int:
+    """How many asks :func:`run` makes: ``repeats`` cold ones, ``n_workers`` in sequence, ``repeats`` bursts."""
+    return repeats + n_workers + repeats * n_workers
+
+
+def run(base: Path, workdir: Path, n_workers: int, repeats: int, bar: tqdm | None = None) -> dict:
+    """(a)-(d) on copies of the study in ``base``; ``bar``, if given, is advanced by the asks made, between
+    the measurements."""
+
+    def done(asks: int) -> None:
+        if bar is not None:
+            bar.update(asks)
+
     cold = []
     for r in range(repeats):
         studies = restarted(base, workdir, f"cold{r}")
@@ -172,6 +187,7 @@ def run(base: Path, workdir: Path, n_workers: int, repeats: int) -> dict:
         studies.ask(STUDY)
         cold.append(time.perf_counter() - begun)
         studies.close()
+        done(1)
 
     studies = restarted(base, workdir, "sequential")
     sequential, sequential_trials = [], []
@@ -180,6 +196,7 @@ def run(base: Path, workdir: Path, n_workers: int, repeats: int) -> dict:
         sequential_trials.append(studies.ask(STUDY, worker_id=f"worker-{i}"))
         sequential.append(time.perf_counter() - begun)
     studies.close()
+    done(n_workers)
 
     bursts = []
     for r in range(repeats):
@@ -204,6 +221,7 @@ def run(base: Path, workdir: Path, n_workers: int, repeats: int) -> dict:
         result["memo"] = memo_stats(later_asks(result["trials"]))
         bursts.append(result)
         studies.close()
+        done(n_workers)
     return {
         "cold": cold,
         "sequential": sequential,
@@ -272,10 +290,19 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="mboa-burst-") as tmp:
         workdir = Path(tmp)
         base = workdir / "study.db"
-        build_study(base, args.n_complete, args.seed)
+        # Bars on stderr, only on a terminal (disable=None): the study's history, then the measured asks.
+        with tqdm(total=args.n_complete, desc="MBOA cart-pole history", unit="trial", disable=None) as bar:
+            build_study(base, args.n_complete, args.seed, bar)
+        bar = tqdm(
+            total=len(SETTINGS) * asks_of_run(args.workers, args.repeats),
+            desc="cold asks and bursts",
+            unit="ask",
+            disable=None,
+        )
         for title, fraction in SETTINGS.items():
             mboa_optimizer.ACQUISITION_REFINE_FRACTION = fraction
-            texts.append(tables(run(base, workdir, args.workers, args.repeats), args.workers, title))
+            texts.append(tables(run(base, workdir, args.workers, args.repeats, bar), args.workers, title))
+        bar.close()
         mboa_optimizer.ACQUISITION_REFINE_FRACTION = SETTINGS[next(iter(SETTINGS))]
     load_after = os.getloadavg()
     spec = preset()

@@ -22,6 +22,7 @@ import time
 
 import numpy as np
 from threadpoolctl import threadpool_limits
+from tqdm import tqdm
 
 from mboa.bench.results import write_result
 from mboa.client.policies import Policy
@@ -47,8 +48,9 @@ def _counted(episode_returns):
     return counting
 
 
-def study_history(n: int, seed: int) -> list[tuple[np.ndarray, float, object]]:
-    """n trials of a real MBOA cart-pole study: (theta, return, episode)."""
+def study_history(n: int, seed: int, bar: tqdm | None = None) -> list[tuple[np.ndarray, float, object]]:
+    """n trials of a real MBOA cart-pole study: (theta, return, episode); ``bar``, if given, is advanced by one
+    after each tell."""
     spec = preset(name="bench", seed=seed)
     optimizer, policy, env = Optimizer(spec), Policy(spec.policy), CartPoleEnv()
     rng = np.random.default_rng([seed, 11])
@@ -59,11 +61,16 @@ def study_history(n: int, seed: int) -> list[tuple[np.ndarray, float, object]]:
         episode = episode_from(trajectory)
         optimizer.tell(suggestion.key, ret, episode)
         history.append((suggestion.theta, ret, episode))
+        if bar is not None:
+            bar.update()
     return history
 
 
-def cold_asks(history, n: int, repeats: int, seed: int) -> tuple[list, list[tuple[int, float]]]:
-    """The AskInfo of each cold ask, and the (steps, seconds) of the rollout kernel in it."""
+def cold_asks(
+    history, n: int, repeats: int, seed: int, bar: tqdm | None = None
+) -> tuple[list, list[tuple[int, float]]]:
+    """The AskInfo of each cold ask, and the (steps, seconds) of the rollout kernel in it; ``bar``, if given,
+    is advanced by one after each ask."""
     infos, kernel = [], []
     for r in range(repeats):
         optimizer = Optimizer(preset(name="bench", seed=seed))
@@ -72,6 +79,8 @@ def cold_asks(history, n: int, repeats: int, seed: int) -> tuple[list, list[tupl
         KERNEL.update(steps=0, seconds=0.0)
         infos.append(optimizer.ask(key=1000 + r).info)
         kernel.append((KERNEL["steps"], KERNEL["seconds"]))
+        if bar is not None:
+            bar.update()
     return infos, kernel
 
 
@@ -120,8 +129,11 @@ def main(argv: list[str] | None = None) -> int:
     RolloutKernel.episode_returns = _counted(RolloutKernel.episode_returns)
     sizes = [int(v) for v in args.sizes.split(",")]
     started, load_before = time.monotonic(), os.getloadavg()
-    history = study_history(max(sizes), args.seed)
-    results = {n: cold_asks(history, n, args.repeats, args.seed) for n in sizes}
+    # Bars on stderr, only on a terminal (disable=None): the study's history, then the cold asks.
+    with tqdm(total=max(sizes), desc="MBOA cart-pole history", unit="trial", disable=None) as bar:
+        history = study_history(max(sizes), args.seed, bar)
+    with tqdm(total=len(sizes) * args.repeats, desc="cold asks", unit="ask", disable=None) as bar:
+        results = {n: cold_asks(history, n, args.repeats, args.seed, bar) for n in sizes}
     spec = preset()
     text = table(results, (len(spec.model.transition_features), spec.policy.observation_size))
     lengths = [len(e.rewards) for _, _, e in history]

@@ -17,9 +17,10 @@ import time
 
 import numpy as np
 from threadpoolctl import threadpool_info
+from tqdm import tqdm
 
 import mboa.service.optimizer.mboa as optimizer_module
-from mboa.bench.results import write_result
+from mboa.bench.results import print_above, write_result
 from mboa.service.optimizer import Optimizer
 from mboa.sims.cartpole import preset
 
@@ -62,10 +63,14 @@ def main(argv: list[str] | None = None) -> int:
         "|---|---|---|---|",
     ]
     cold_ask_seconds(10, 1, True)  # warm-up: imports, first allocations
-    for n in (int(size) for size in args.sizes.split(",")):
+    sizes = [int(size) for size in args.sizes.split(",")]
+    # A bar of sizes on stderr, only on a terminal (disable=None); the table's lines are printed above it.
+    bar = tqdm(sizes, desc="BOA cold asks, caller's BLAS and one thread", unit="size", disable=None)
+    for n in bar:
         free, limited = cold_ask_seconds(n, args.repeats, False), cold_ask_seconds(n, args.repeats, True)
         lines.append(f"| {n} | {free:.3f} | {limited:.3f} | {free / limited:.1f}x |")
-        print(lines[-1], flush=True)
+        print_above(bar, lines[-1], flush=True)
+    bar.close()
     context = (
         f"BOA cold asks in one process; the caller's BLAS threads {threads} (not pinned); medians of "
         f"{args.repeats}. Machine: {os.cpu_count()} cores; load average (1, 5, 15 min) at the start "

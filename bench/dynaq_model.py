@@ -10,7 +10,9 @@ import argparse
 import sys
 import time
 
-from mboa.bench.results import write_result
+from tqdm import tqdm
+
+from mboa.bench.results import print_above, write_result
 
 EPISODES_SHOWN = (5, 10, 25, 50)
 
@@ -32,14 +34,17 @@ def main(argv: list[str] | None = None) -> int:
         + " | best return of any episode | seconds |",
         "|---|" + "---|" * (len(shown) + 2),
     ]
-    for model in ("learned", "simulator"):
+    # A bar of planning models on stderr, only on a terminal; the table's lines are printed above it.
+    bar = tqdm(("learned", "simulator"), desc=f"DYNA-Q on {args.task}", unit="model", disable=None)
+    for model in bar:
         started = time.perf_counter()
         returns = dynaq.run(args.task, list(range(args.seeds)), args.episodes, params={"model": model})
         seconds = time.perf_counter() - started
         mean, half = confidence_band(returns)
         cells = [f"{mean[k - 1]:.1f} (+-{half[k - 1]:.1f})" for k in shown]
         lines.append(f"| {model} | " + " | ".join(cells) + f" | {returns.max():.1f} | {seconds:.0f} |")
-        print(lines[-1], flush=True)
+        print_above(bar, lines[-1], flush=True)
+    bar.close()
     text = "\n".join(lines)
     context = (
         f"DYNA-Q with its TUNED parameters on {args.task}, seeds 0-{args.seeds - 1} stepped together (the seeds of "

@@ -28,8 +28,9 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy  # noqa: E402
 from scipy.linalg import cho_solve  # noqa: E402
+from tqdm import tqdm  # noqa: E402
 
-from mboa.bench.results import write_result  # noqa: E402
+from mboa.bench.results import print_above, write_result  # noqa: E402
 from mboa.service.optimizer import gp  # noqa: E402
 
 
@@ -132,9 +133,13 @@ def main(argv: list[str] | None = None) -> int:
         "| max abs diff log hp |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
+    # A bar of problems (n x d x prior mean) on stderr, only on a terminal (disable=None), advanced after a
+    # problem's fits, never between them; the table's rows are printed above it.
+    bar = tqdm(total=len(sizes) * len(dims) * 2, desc="GP fits, old and new", unit="problem", disable=None)
     for n in sizes:
         for d in dims:
             for with_mean in (False, True):
+                bar.set_postfix_str(f"n {n}, d {d}", refresh=False)
                 X, y, m = problem(n, d, with_mean)
                 times = {"old": [], "new": []}
                 fits = {}
@@ -153,7 +158,9 @@ def main(argv: list[str] | None = None) -> int:
                     f"{gain:.1e} | {diff:.1e} |"
                 )
                 rows.append(row)
-                print(row, flush=True)
+                print_above(bar, row, flush=True)
+                bar.update()
+    bar.close()
     load_after = os.getloadavg()
     table = "\n".join(rows)
     context = (

@@ -53,7 +53,9 @@ from pathlib import Path  # noqa: E402
 
 import httpx  # noqa: E402
 import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
 
+from mboa.bench.results import print_above  # noqa: E402
 from mboa.bench.soak import command_line, machine_line, tree_memory, write_section  # noqa: E402
 
 MODULE = "mboa.bench.hostile"
@@ -808,11 +810,15 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unknown cases {unknown}; the cases are {', '.join(CASES)}")
     load_before = os.getloadavg()
     rows = []
+    # A bar of cases on stderr, only on a terminal (disable=None); each case's line is printed above it.
+    bar = tqdm(keys, desc="hostile input", unit="case", disable=None)
     with tempfile.TemporaryDirectory(prefix="mboa-hostile-") as tmp:
-        for key in keys:
+        for key in bar:
+            bar.set_postfix_str(key)
             row = run_case(Path(tmp), key)
             peaks = f"peak {mb(row.peak_rss)} MB, PSS {mb(row.peak_pss)} MB"
-            print(
+            print_above(
+                bar,
                 f"{key}: {row.outcome.reply} ({row.seconds:.1f} s, {peaks}, up {row.up})",
                 file=sys.stderr,
                 flush=True,

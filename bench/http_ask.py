@@ -16,16 +16,19 @@ import tempfile
 import time
 
 import numpy as np
+from tqdm import tqdm
 
 from mboa.bench.demo import _free_port, _mboa_command
-from mboa.bench.results import write_result
+from mboa.bench.results import print_above, write_result
 from mboa.client.http import Client
 from mboa.client.policies import Policy
 from mboa.client.worker import run_episode
 from mboa.sims.cartpole import CartPoleEnv, preset
 
 
-def run(prefetch: bool, gap: float, episodes: int, seed: int) -> list[float]:
+def run(prefetch: bool, gap: float, episodes: int, seed: int, bar: tqdm | None = None) -> list[float]:
+    """The client's time of each ask answered by expected improvement; ``bar``, if given, is advanced by one
+    after each episode's tell and pause."""
     with tempfile.TemporaryDirectory(prefix="mboa-bench-") as tmp:
         port = _free_port()
         command = [
@@ -58,6 +61,8 @@ def run(prefetch: bool, gap: float, episodes: int, seed: int) -> list[float]:
                     latencies.append(time.perf_counter() - started)
                 study.tell(trial, *run_episode(env, policy, np.asarray(trial.theta), rng, spec.model.horizon))
                 time.sleep(gap)
+                if bar is not None:
+                    bar.update()
             client.close()
             return latencies
         finally:
@@ -76,14 +81,20 @@ def main(argv: list[str] | None = None) -> int:
         "| seconds between tell and ask | next suggestion computed ahead | median ask [s] | max ask [s] | asks |",
         "|---|---|---|---|---|",
     ]
-    for gap in (float(g) for g in args.gaps.split(",")):
+    gaps = [float(g) for g in args.gaps.split(",")]
+    # A bar of episodes (gaps x with and without prefetch x episodes) on stderr, only on a terminal
+    # (disable=None); the table's lines are printed above it.
+    bar = tqdm(total=len(gaps) * 2 * args.episodes, desc="asks over HTTP", unit="episode", disable=None)
+    for gap in gaps:
         for prefetch in (False, True):
-            latencies = run(prefetch, gap, args.episodes, args.seed)
+            bar.set_postfix_str(f"gap {gap:g} s, prefetch {'on' if prefetch else 'off'}")
+            latencies = run(prefetch, gap, args.episodes, args.seed, bar)
             lines.append(
                 f"| {gap:g} | {'yes' if prefetch else 'no (--no-prefetch)'} | {np.median(latencies):.3f} | "
                 f"{max(latencies):.3f} | {len(latencies)} |"
             )
-            print(lines[-1], flush=True)
+            print_above(bar, lines[-1], flush=True)
+    bar.close()
     text = "\n".join(lines)
     context = (
         "One worker, real cart-pole episodes (the preset), a real server process over HTTP on loopback; the ask "

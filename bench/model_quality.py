@@ -22,6 +22,7 @@ import sys
 import time
 
 import numpy as np
+from tqdm import tqdm
 
 from mboa.bench.results import write_result
 from mboa.client.policies import Policy
@@ -109,7 +110,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--write", default=None)
     args = parser.parse_args(argv)
     started = time.monotonic()
-    results = [run(name, args.seed) for name in args.tasks.split(",")]
+    # A bar of tasks on stderr, only on a terminal (disable=None).
+    bar = tqdm(args.tasks.split(","), desc="learned models", unit="task", disable=None)
+    results = [run(name, args.seed) for name in bar]
     text = table(results)
     context = (
         f"{N_TRAIN} random-policy episodes plus the {N_POLICIES} policies' own train the models; one-step error "

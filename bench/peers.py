@@ -50,6 +50,9 @@ from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from mboa.bench.results import print_above  # noqa: E402
 
 SIZES = (25, 50, 100, 200, 400)
 # boa-se_ard: this project's BOA with the ARD kernel, a supplementary row of the regret tables only.
@@ -342,15 +345,22 @@ def repetitions(n: int, base: int) -> int:
 
 def run_latency(problems, methods, sizes, reps: int, kernel: str, log) -> dict:
     results: dict = {}
+    # A bar of the asks (the untimed first ones included) on stderr, only on a terminal (disable=None),
+    # advanced after each ask's timing.
+    asks = len(problems) * len(methods) * (1 + sum(repetitions(n, reps) for n in sizes))
+    bar = tqdm(total=asks, desc="peers: ask latency", unit="ask", disable=None)
     for problem in problems:
         for method in methods:  # one untimed run first: imports, first-call costs
             X, y = latency_points(problem, sizes[0], 99)
             next_suggestion_seconds(method, problem, X, y, 0, kernel)
+            bar.update()
         for n in sizes:
+            bar.set_postfix_str(f"{problem.name} n={n}", refresh=False)
             for rep in range(repetitions(n, reps)):
                 X, y = latency_points(problem, n, rep)
                 for method in methods:
                     seconds, info = next_suggestion_seconds(method, problem, X, y, rep, kernel)
+                    bar.update()
                     results.setdefault((problem.name, method, n), []).append(seconds)
                     if info is not None:  # BOA's own split of its ask
                         evaluations = info.n_evaluations + getattr(info, "polish_evaluations", 0)
@@ -360,6 +370,7 @@ def run_latency(problems, methods, sizes, reps: int, kernel: str, log) -> dict:
                 f"latency {problem.name} n={n}: "
                 + ", ".join(f"{m} {np.median(results[(problem.name, m, n)]):.3f} s" for m in methods)
             )
+    bar.close()
     return results
 
 
@@ -428,14 +439,18 @@ def _regret_job(job: tuple) -> list[float]:
     return run_regret_one(method, PROBLEMS[name], seed, count, kernel)
 
 
-def run_jobs(function, jobs: dict, workers: int, log) -> dict:
+def run_jobs(function, jobs: dict, workers: int, log, desc: str = "peers") -> dict:
     """``{key: function(job)}``, in ``workers`` spawned processes (one BLAS and torch thread each) when
-    more than one; the results do not depend on timing, so they are the same either way."""
+    more than one; the results do not depend on timing, so they are the same either way. A bar of the jobs
+    (``desc``) is on stderr while they run, only on a terminal (disable=None)."""
     results: dict = {}
+    bar = tqdm(total=len(jobs), desc=desc, unit="run", disable=None)
     if workers <= 1:
         for key, job in jobs.items():
             results[key] = function(job)
             log(f"done {key}")
+            bar.update()
+        bar.close()
         return results
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from multiprocessing import get_context
@@ -445,6 +460,8 @@ def run_jobs(function, jobs: dict, workers: int, log) -> dict:
         for future in as_completed(futures):
             results[futures[future]] = future.result()
             log(f"done {futures[future]}")
+            bar.update()
+    bar.close()
     return results
 
 
@@ -456,7 +473,7 @@ def run_regret(problems, methods, seeds, kernel: str, log, trials: dict | None =
         for method in sorted(methods, key=lambda m: m.startswith("boa")):
             for seed in seeds:
                 jobs[(problem.name, method, seed)] = (method, problem.name, seed, count, kernel)
-    results = run_jobs(_regret_job, jobs, workers, log)
+    results = run_jobs(_regret_job, jobs, workers, log, "peers: regret")
     for problem in problems:
         for method in methods:
             finals = [simple_regret(results[(problem.name, method, s)], problem.minimum)[-1] for s in seeds]
@@ -544,7 +561,7 @@ def run_tasks(task_names, methods, seeds, episodes: dict, log, workers: int = 1)
         for method in methods
         for seed in seeds
     }
-    results = run_jobs(_task_job, jobs, workers, log)
+    results = run_jobs(_task_job, jobs, workers, log, "peers: tasks")
     for task in task_names:
         for method in methods:
             bests = [max(results[(task, method, s)]) for s in seeds]
@@ -696,7 +713,8 @@ def main(argv: list[str] | None = None) -> int:
     blas = ", ".join(f"{i['internal_api']} {i['num_threads']}" for i in threadpool_info())
 
     def log(text: str) -> None:
-        print(f"[{time.monotonic() - started:6.0f} s, load {load()}] {text}", flush=True)
+        # Above the part's progress bar, when one is on the terminal (tqdm's class clears every bar).
+        print_above(tqdm, f"[{time.monotonic() - started:6.0f} s, load {load()}] {text}", flush=True)
 
     sections = []
     if "latency" in parts:

@@ -28,8 +28,9 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 from scipy import stats  # noqa: E402
+from tqdm import tqdm  # noqa: E402
 
-from mboa.bench.results import write_result  # noqa: E402
+from mboa.bench.results import print_above, write_result  # noqa: E402
 
 SPEC = Path(__file__).resolve().parent.parent / "docs" / "specs" / "pendulum-v1.json"
 REEVALUATION_STREAM = 99  # the fresh episodes' generator is default_rng([seed, 99]); the study's is [seed, 7]
@@ -265,17 +266,24 @@ def main(argv: list[str] | None = None) -> int:
     load = os.getloadavg()
     started = time.monotonic()
     runs: dict[str, list[Run]] = {"mboa": [], "boa": []}
+    # A bar of runs (seeds x algorithms) on stderr, only on a terminal (disable=None); each run's line is
+    # printed above it.
+    bar = tqdm(total=2 * len(seeds), desc="Pendulum-v1 studies", unit="run", disable=None)
     for seed in seeds:
         for algorithm in ("mboa", "boa"):
+            bar.set_postfix_str(f"{algorithm} seed {seed}", refresh=False)
             record = run(algorithm, seed, args.episodes, args.reevaluate, Path(args.spec))
             runs[algorithm].append(record)
             betas = [f"{b:.2f}" for b in record.beta if b is not None]
-            print(
+            print_above(
+                bar,
                 f"{algorithm} seed {seed}: best episode {max(record.returns):.1f}, re-evaluated "
                 f"{record.reevaluated_mean:.1f} (highest-episode theta {record.luckiest_mean:.1f}), "
                 f"beta {' '.join(betas) or '-'}",
                 flush=True,
             )
+            bar.update()
+    bar.close()
     lines = report(runs, args.episodes, args.reevaluate)
     print("\n".join(lines))
     wall = time.monotonic() - started

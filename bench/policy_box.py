@@ -13,6 +13,7 @@ import argparse
 import sys
 
 import numpy as np
+from tqdm import tqdm
 
 from mboa.bench.results import write_result
 
@@ -30,7 +31,10 @@ def box_returns(task_name: str, n_thetas: int, seed: int) -> tuple[np.ndarray, n
     batch = task.make_env.batch_class(batch=n_thetas)
     states = batch.reset(rng)
     returns, lengths = np.zeros(n_thetas), np.zeros(n_thetas, dtype=int)
-    for _ in range(batch.horizon):
+    # A bar of the batch's time steps on stderr, only on a terminal (disable=None); it stops short of the
+    # horizon when every episode has ended.
+    steps = tqdm(range(batch.horizon), desc=f"{task_name}: {n_thetas} episodes", unit="step", disable=None)
+    for _ in steps:
         running = ~batch.ended
         if not running.any():
             break
@@ -38,6 +42,7 @@ def box_returns(task_name: str, n_thetas: int, seed: int) -> tuple[np.ndarray, n
         states, rewards, _, _ = batch.step(actions)
         returns += rewards
         lengths += running
+    steps.close()
     return returns, lengths
 
 

@@ -18,9 +18,10 @@ import sys
 import time
 
 import numpy as np
+from tqdm import tqdm
 
 from mboa.bench.peers import hartmann6
-from mboa.bench.results import write_result
+from mboa.bench.results import print_above, write_result
 from mboa.client.schema import StudySpec
 from mboa.service.optimizer import Optimizer
 
@@ -101,17 +102,36 @@ def main(argv: list[str] | None = None) -> int:
         f"| gp.kernel | polish | regret after {args.trials} trials: median | IQR | per seed |",
         "|---|---|---|---|---|",
     ]
-    for kernel in args.kernels.split(","):
+    kernels = args.kernels.split(",")
+    sizes = [int(size) for size in args.sizes.split(",") if size]
+    # A bar of runs (kernels x polish x seeds studies, then sizes x polish ask timings) on stderr, only on a
+    # terminal (disable=None), advanced between the runs; the tables' lines are printed above it.
+    bar = tqdm(
+        total=len(kernels) * 2 * args.seeds + len(sizes) * 2,
+        desc="BOA on Hartmann-6",
+        unit="run",
+        disable=None,
+    )
+    for kernel in kernels:
         for polish in (False, True):
-            regrets = [regret(seed, polish, args.trials, kernel=kernel) for seed in range(args.seeds)]
+            bar.set_postfix_str(f"{kernel}, polish {'on' if polish else 'off'}", refresh=False)
+            regrets = []
+            for seed in range(args.seeds):
+                regrets.append(regret(seed, polish, args.trials, kernel=kernel))
+                bar.update()
             per_seed = " ".join(f"{r:.1e}" for r in regrets)
             table.append(f"| {kernel} | {'on' if polish else 'off'} | {quartiles(regrets)} | {per_seed} |")
-            print(table[-1], flush=True)
+            print_above(bar, table[-1], flush=True)
     timing = ["| n | ask, polish off [ms] | ask, polish on [ms] | added [ms] |", "|---|---|---|---|"]
-    for n in (int(size) for size in args.sizes.split(",") if size):
-        off, on = ask_seconds(n, False, args.repeats), ask_seconds(n, True, args.repeats)
+    for n in sizes:
+        bar.set_postfix_str(f"ask time at n {n}", refresh=False)
+        off = ask_seconds(n, False, args.repeats)
+        bar.update()
+        on = ask_seconds(n, True, args.repeats)
+        bar.update()
         timing.append(f"| {n} | {off * 1e3:.1f} | {on * 1e3:.1f} | {(on - off) * 1e3:.1f} |")
-        print(timing[-1], flush=True)
+        print_above(bar, timing[-1], flush=True)
+    bar.close()
     blas = ", ".join(f"{v}={os.environ.get(v, 'unset')}" for v in BLAS_VARIABLES)
     context = (
         f"BOA in-process on Hartmann-6 (maximum {HARTMANN6_MAX}, [-1, 1]^6 mapped onto [0, 1]^6, exact "

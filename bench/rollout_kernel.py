@@ -34,10 +34,11 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 from threadpoolctl import threadpool_limits  # noqa: E402
+from tqdm import tqdm  # noqa: E402
 
 import mboa.service.optimizer.mboa as mboa_module  # noqa: E402
 from mboa.bench.ask_latency import study_history  # noqa: E402
-from mboa.bench.results import write_result  # noqa: E402
+from mboa.bench.results import print_above, write_result  # noqa: E402
 from mboa.service.optimizer import Optimizer  # noqa: E402
 from mboa.service.optimizer.rollouts import compiled_kernel, model_mean_numpy  # noqa: E402
 from mboa.sims.cartpole import preset  # noqa: E402
@@ -134,9 +135,13 @@ def main(argv: list[str] | None = None) -> int:
     threadpool_limits(1)
     load_before, started = os.getloadavg(), time.perf_counter()
     sizes = [int(s) for s in args.sizes.split(",")]
-    history = study_history(max(sizes), args.seed)
+    # Bars on stderr, only on a terminal (disable=None): the study's history, then the sizes replayed (the
+    # tables are printed above the bar).
+    with tqdm(total=max(sizes), desc="MBOA cart-pole history", unit="trial", disable=None) as bar:
+        history = study_history(max(sizes), args.seed, bar)
     sections = []
-    for n in sizes:
+    bar = tqdm(sizes, desc="one ask's rollouts, replayed", unit="size", disable=None)
+    for n in bar:
         timings = replay(recorded_calls(history, n, args.seed), args.repeats)
         steps, base = timings.pop("steps"), timings["kernel, 64 slots (as the optimizer runs it)"]
         thetas, calls = timings.pop("thetas"), timings.pop("calls")
@@ -149,7 +154,8 @@ def main(argv: list[str] | None = None) -> int:
         for name, seconds in timings.items():
             lines.append(f"| {name} | {seconds:.4f} | {steps / seconds:,.0f} | {seconds / base:.2f}x |")
         sections.append("\n".join(lines))
-        print(sections[-1], flush=True)
+        print_above(bar, sections[-1], flush=True)
+    bar.close()
     context = (
         "One process, BLAS pinned to one thread; medians of the repeats. The calls are those of one cold ask "
         "of a real MBOA cart-pole study (preset: horizon 1000, 6 rollouts, DIRECT budget 400).\n"

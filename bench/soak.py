@@ -36,6 +36,7 @@ import argparse  # noqa: E402
 import contextlib  # noqa: E402
 import multiprocessing  # noqa: E402
 import platform  # noqa: E402
+import queue  # noqa: E402
 import re  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
@@ -47,6 +48,7 @@ from collections import Counter  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
 
 MODULE = "mboa.bench.soak"
 HEALTH_EVERY = 0.1  # seconds between /healthz (and read) samples
@@ -424,16 +426,32 @@ def run(args) -> dict:
             time.sleep(args.warm_seconds)  # processes up, clients connected
             stop, samples = threading.Event(), {}
             samplers = sample_server(server.pid, url, "/v1/studies/soak-mboa-0", stop, samples)
+            # A bar of the soak's seconds on stderr, only on a terminal (disable=None): this process waits
+            # for the workers' summaries a second at a time and moves the bar between the waits (as before,
+            # it gives up when no summary came for seconds + 120 s).
+            bar = tqdm(total=round(args.seconds), desc="soak", unit="s", disable=None)
             started = time.monotonic()
             go.set()
             summaries, stuck, finished = [], 0, 0
+            patience = started + args.seconds + 120
             while finished < len(processes):
-                item = results.get(timeout=args.seconds + 120)
+                try:
+                    item = results.get(timeout=1.0)
+                except queue.Empty:
+                    if time.monotonic() > patience:
+                        raise
+                    bar.update(min(round(time.monotonic() - started), bar.total) - bar.n)
+                    if bar.n >= bar.total:
+                        bar.set_postfix_str("waiting for the workers' summaries", refresh=False)
+                    continue
+                patience = time.monotonic() + args.seconds + 120
                 if "stuck" in item:
                     stuck += item["stuck"]
                     finished += 1
                 else:
                     summaries.append(item)
+            bar.update(bar.total - bar.n)
+            bar.close()
             elapsed = args.seconds
             stop.set()
             for thread in samplers:

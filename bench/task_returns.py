@@ -13,9 +13,10 @@ import sys
 import time
 
 import numpy as np
+from tqdm import tqdm
 
 from mboa.bench.demo import run_in_process
-from mboa.bench.results import write_result
+from mboa.bench.results import print_above, write_result
 from mboa.sims import tasks
 
 
@@ -34,9 +35,22 @@ def main(argv: list[str] | None = None) -> int:
         "| median ask [s] | median beta |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for task in args.tasks.split(","):
+    task_names = args.tasks.split(",")
+    # A bar of episodes on stderr, only on a terminal (disable=None), advanced after each tell; the table's
+    # lines are printed above it.
+    bar = tqdm(
+        total=len(task_names) * 2 * len(seeds) * args.episodes,
+        desc="in-process studies",
+        unit="episode",
+        disable=None,
+    )
+    for task in task_names:
         for algorithm in ("mboa", "boa"):
-            records = [run_in_process(task, args.episodes, seed, algorithm) for seed in seeds]
+            bar.set_postfix_str(f"{task} {algorithm}", refresh=False)
+            records = [
+                run_in_process(task, args.episodes, seed, algorithm, lambda _record: bar.update())
+                for seed in seeds
+            ]
             bests = [r.best for r in records]
             at = [int(np.argmax(r.returns)) + 1 for r in records]
             asks = [
@@ -52,7 +66,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"{', '.join(map(str, at))} | {np.mean([np.mean(r.returns) for r in records]):.1f} | "
                 f"{np.median(asks):.3f} | {beta} |"
             )
-            print(lines[-1], flush=True)
+            print_above(bar, lines[-1], flush=True)
+    bar.close()
     text = "\n".join(lines)
     wall = time.monotonic() - started
     context = f"In-process studies (`mboa demo --workers 0`), the tasks' presets; wall {wall:.0f} s."

@@ -24,9 +24,10 @@ import threading
 import time
 
 import numpy as np
+from tqdm import tqdm
 
 from mboa.bench.demo import _free_port, start_server
-from mboa.bench.results import write_result
+from mboa.bench.results import print_above, write_result
 from mboa.client.http import Client
 from mboa.client.policies import Policy
 from mboa.client.worker import run_episode
@@ -100,11 +101,19 @@ def main(argv: list[str] | None = None) -> int:
     load_before = os.getloadavg()
     started = time.perf_counter()
     rates: dict[str, list[float]] = {name: [] for name, _, _ in SETTINGS}
+    # A bar of runs (repeats x settings) on stderr, only on a terminal (disable=None); each run's line is
+    # printed above it.
+    bar = tqdm(total=args.repeats * len(SETTINGS), desc="server throughput", unit="run", disable=None)
     for repeat in range(args.repeats):
         for name, n_studies, n_workers in SETTINGS:
+            bar.set_postfix_str(name)
             seconds, count = run(n_studies, n_workers, args.tells, args.warm, args.seed + 10 * repeat)
             rates[name].append(count / seconds)
-            print(f"{name}: {count} tells in {seconds:.1f} s = {count / seconds:.2f} per s", flush=True)
+            print_above(
+                bar, f"{name}: {count} tells in {seconds:.1f} s = {count / seconds:.2f} per s", flush=True
+            )
+            bar.update()
+    bar.close()
     base = np.median(rates[SETTINGS[0][0]])
     lines = [
         "| setting | tells per second (each repeat) | median | / 1 study, 1 worker |",

@@ -40,11 +40,12 @@ from contextlib import contextmanager  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
 
 from mboa.bench.ask_burst import STUDY as BURST_STUDY  # noqa: E402
 from mboa.bench.ask_burst import build_study, measure_burst  # noqa: E402
 from mboa.bench.demo import _free_port, start_server  # noqa: E402
-from mboa.bench.results import write_result  # noqa: E402
+from mboa.bench.results import print_above, write_result  # noqa: E402
 from mboa.client import Client, ZenohClient  # noqa: E402
 from mboa.client.schema import InitialDesign, TellRequest, Trajectory  # noqa: E402
 from mboa.client.wire import encode_tell  # noqa: E402
@@ -201,26 +202,46 @@ def main(argv: list[str] | None = None) -> int:
     worker_counts = [int(w) for w in args.workers.split(",")]
 
     ready, tells, cold = {}, {}, {}
+    # A bar of the runs (ready-ask runs, 1000-step tells, the burst study's 20 trials counted as one, the
+    # bursts) on stderr, only on a terminal (disable=None); advanced between the runs, the progress lines
+    # printed above it.
+    bar = tqdm(
+        total=len(worker_counts) * len(TRANSPORTS) + 2 * len(TRANSPORTS) + 1,
+        desc="HTTP and Zenoh",
+        unit="run",
+        disable=None,
+    )
     with tempfile.TemporaryDirectory(prefix="mboa-transport-") as tmp:
         workdir = Path(tmp)
         with server(workdir / "ready.db", workdir / "server.log") as (url, endpoint):
             for workers in worker_counts:
                 for transport in TRANSPORTS:
+                    bar.set_postfix_str(f"ready asks, {transport}, {workers} workers")
                     name = f"ready-{transport}-{workers}"
                     ready[transport, workers] = ready_round_trips(
                         transport, url, endpoint, name, workers, args.seconds
                     )
-                    print(transport, workers, ready[transport, workers], file=sys.stderr, flush=True)
+                    print_above(
+                        bar, transport, workers, ready[transport, workers], file=sys.stderr, flush=True
+                    )
+                    bar.update()
             for transport in TRANSPORTS:
+                bar.set_postfix_str(f"1000-step tells, {transport}")
                 tells[transport] = long_tells(
                     transport, url, endpoint, f"tell-{transport}", args.tell_repeats
                 )
-                print(transport, tells[transport], file=sys.stderr, flush=True)
+                print_above(bar, transport, tells[transport], file=sys.stderr, flush=True)
+                bar.update()
         base = workdir / "burst.db"
+        bar.set_postfix_str("the burst's MBOA study")
         build_study(base, n_complete=20, seed=0)
+        bar.update()
         for transport in TRANSPORTS:
+            bar.set_postfix_str(f"cold asks, {transport}")
             cold[transport] = cold_asks(transport, base, workdir, args.burst_workers)
-            print(transport, cold[transport], file=sys.stderr, flush=True)
+            print_above(bar, transport, cold[transport], file=sys.stderr, flush=True)
+            bar.update()
+    bar.close()
 
     lines = [
         "## Ready asks: ask + tell round trips",
