@@ -664,10 +664,11 @@ def git_state() -> str:
             return ""
 
     commit = git("rev-parse", "--short", "HEAD") or "unknown"
-    dirty = git("status", "--short", "--", "service", "client", "sims")
+    # --porcelain's lines are "XY path"; strip() would eat the first line's leading blank (" M path").
+    dirty = git("status", "--porcelain", "--no-renames", "--", "service", "client", "sims")
     if dirty:
         return f"commit {commit}, with uncommitted changes in: " + ", ".join(
-            line[3:] for line in dirty.splitlines()
+            line.split(maxsplit=1)[1] for line in dirty.splitlines()
         )
     return f"commit {commit} (service/, client/, sims/ clean)"
 
