@@ -1,6 +1,7 @@
-"""The benchmarks' progress bars: on stderr when it is a terminal, nowhere when it is not, and the printed table
-the same either way (bench/policy_box.py, a one-second benchmark, stands for all of them: each draws its bar
-with ``tqdm(..., disable=None)`` and prints above it with ``mboa.bench.results.print_above``)."""
+"""The progress bars of the benchmarks and the demo: on stderr when it is a terminal, nowhere when it is
+not, and the printed table the same either way (bench/policy_box.py, a one-second benchmark, stands for all
+the benchmarks: each draws its bar with ``tqdm(..., disable=None)`` and prints above it with
+``mboa.bench.results.print_above``)."""
 
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ COMMAND = [sys.executable, "-m", "mboa.bench.policy_box", "--thetas", "400"]
 BAR_CHARACTERS = ("\r", "\x1b[", "\u2588", "step/s", "cartpole: 400 episodes")
 
 
-def _run_with_stderr_on_a_terminal() -> tuple[str, str]:
+def _run_with_stderr_on_a_terminal(command: list[str] = COMMAND) -> tuple[str, str]:
     """(stdout through a pipe, what was written to the pseudo-terminal that is the benchmark's stderr)."""
     leader, follower = pty.openpty()
     fcntl.ioctl(follower, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 120, 0, 0))  # rows, columns
@@ -38,7 +39,7 @@ def _run_with_stderr_on_a_terminal() -> tuple[str, str]:
     reader = threading.Thread(target=drain, daemon=True)
     reader.start()
     try:
-        process = subprocess.Popen(COMMAND, stdout=subprocess.PIPE, stderr=follower, text=True)
+        process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=follower, text=True)
         os.close(follower)
         stdout, _ = process.communicate(timeout=120)
         reader.join(timeout=30)
@@ -73,3 +74,30 @@ def test_print_above_prints_what_print_prints(capsys):
     out, err = capsys.readouterr()
     assert out == "a|1!\nthrough the class\n"
     assert err == "to stderr\n"
+
+
+def test_the_demo_draws_its_bar_of_episodes_on_a_terminal_only():
+    demo = [
+        sys.executable,
+        "-m",
+        "mboa",
+        "demo",
+        "--task",
+        "mountain_car",
+        "--episodes",
+        "3",
+        "--workers",
+        "0",
+    ]
+    table, terminal = _run_with_stderr_on_a_terminal(demo)
+    assert "mountain_car mboa: 100%" in terminal and "3/3" in terminal and "best=" in terminal, terminal
+    piped = subprocess.run(demo, capture_output=True, text=True, timeout=120, check=True)
+    assert piped.stderr == ""
+    for stdout in (
+        table,
+        piped.stdout,
+    ):  # the table alone on stdout either way: a header, 3 episodes, a summary
+        lines = stdout.splitlines()
+        assert lines[1].split() == ["episode", "trial", "return", "length", "best", "beta", "ask", "[s]"]
+        assert [line.split()[0] for line in lines[2:5]] == ["1", "2", "3"] and lines[5].startswith("summary:")
+        assert not any(c in stdout for c in BAR_CHARACTERS)
