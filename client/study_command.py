@@ -647,6 +647,6 @@ def _delete(args: argparse.Namespace) -> int:
         )
         if not args.yes:
             _confirm(args.name, what)
-        client.delete_study(args.name)
-    print(f"deleted study {args.name}")
+        trials = client.delete_study(args.name)
+    print(f"deleted study {args.name} ({trials} trials)")
     return EXIT_OK
