@@ -45,6 +45,7 @@ __all__ = [
 ROUTES: dict[str, tuple[str, str]] = {
     "list": ("GET", "/v1/studies"),
     "create": ("POST", "/v1/studies"),
+    "delete": ("DELETE", "/v1/studies/{name}"),
     "get": ("GET", "/v1/studies/{name}"),
     "ask": ("POST", "/v1/studies/{name}/ask"),
     "add": ("POST", "/v1/studies/{name}/trials"),

@@ -7,10 +7,10 @@ picks the transport from the address.
 
 Both transports behave alike on failure: an error reply raises :class:`ServiceError` (or
 :class:`StudyFinishedError`) with the HTTP status; a server that cannot be reached is waited for, with a log
-line saying so, for up to ``retry_seconds``; every request is safe to repeat (a tell is idempotent per
-trial, and every ask and add carries a request id, so a repeated one returns the same trial) and is retried
-when a connection is lost; a reply that takes longer than ``timeout`` raises :class:`ServiceTimeoutError`,
-which names the endpoint.
+line saying so, for up to ``retry_seconds``; every request but a study's deletion is safe to repeat (a tell
+is idempotent per trial, and every ask and add carries a request id, so a repeated one returns the same
+trial) and is retried when a connection is lost; a reply that takes longer than ``timeout`` raises
+:class:`ServiceTimeoutError`, which names the endpoint.
 
 Trials have secrets: the reply to the ask that created a trial carries ``Trial.secret``, and its tell,
 heartbeat and fail need it; pass the ``Trial`` itself (or the id and ``secret=``).
@@ -47,6 +47,7 @@ log = logging.getLogger("mboa.client")
 Operation = Literal[
     "list",
     "create",
+    "delete",
     "get",
     "ask",
     "add",
@@ -59,9 +60,10 @@ Operation = Literal[
     "fail",
     "trajectory",
 ]
-# Operations that may not be repeated blindly. None: an ask or add carries a request id (a repeated one
-# returns the same trial) and everything else is idempotent.
-NOT_IDEMPOTENT: frozenset[str] = frozenset()
+# Operations that may not be repeated blindly: a delete sent again after its reply was lost would find no
+# study and say 404, so a lost connection raises ServiceUnavailableError (may_have_arrived) instead. An ask
+# or add carries a request id (a repeated one returns the same trial) and everything else is idempotent.
+NOT_IDEMPOTENT: frozenset[str] = frozenset({"delete"})
 
 
 def token_from_environment(token: str | None) -> str | None:
@@ -219,6 +221,15 @@ class ServiceClient:
 
     def studies(self) -> list[StudySummary]:
         return [StudySummary.model_validate(s) for s in self.transport.request("list")]
+
+    def delete_study(self, name: str) -> int:
+        """Delete a study with all its trials and trajectories (an admin token's action); the name can then
+        be created again, with any spec. Returns how many trials it had.
+
+        Raises :class:`ServiceError`: status 404 when there is no such study, 403 for a token that is not an
+        admin's. Not retried once it may have arrived (a retry would find nothing): a lost reply raises
+        :class:`ServiceUnavailableError` with ``may_have_arrived``."""
+        return int(self.transport.request("delete", name)["trials"])
 
 
 def _trial_id(trial: Trial | int) -> int:

@@ -18,8 +18,8 @@ Retries: every request is safe to send again (a tell is idempotent per trial, an
 request id: a repeated one returns the same trial), and is sent again after a lost reply. A read, tell,
 heartbeat or fail never waits behind a computation, so one without a reply for ``attempt_seconds`` is taken
 as lost; an ask or add (which may wait behind others' asks) waits ``timeout``. An ask without a request id
-(sent by hand, not through :class:`Study`) is never sent twice: a lost reply raises
-:class:`ServiceUnavailableError` with ``may_have_arrived=True``.
+(sent by hand, not through :class:`Study`) is never sent twice, nor is a delete (sent again, it would find no
+study): a lost reply raises :class:`ServiceUnavailableError` with ``may_have_arrived=True``.
 """
 
 from __future__ import annotations
@@ -238,7 +238,7 @@ class ZenohTransport:
             raise_for_error(422, "invalid", f"invalid study name {name!r}")
         if operation == "get":
             return study_key(name)
-        if operation in ("create", "ask", "add", "best", "diagnostics", "trials"):
+        if operation in ("create", "delete", "ask", "add", "best", "diagnostics", "trials"):
             return study_key(name, operation)
         return study_key(name, "trials", int(trial_id), *(() if operation == "trial" else (operation,)))
 

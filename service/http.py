@@ -16,7 +16,7 @@ What every request goes through, outermost first (pure ASGI middleware, so nothi
    passed, and the rest of the body is never read.
 
 Then the route's bearer token (``Authorization: Bearer <token>``, checked by the ``Authenticator`` for the
-route's action, read/create/run, and the study in its path): 401 ``unauthorized`` (with
+route's action, read/create/run, admin to delete a study, and the study in its path): 401 ``unauthorized`` (with
 ``WWW-Authenticate: Bearer``) or 403 ``forbidden``. ``/healthz``, ``/docs`` and ``/openapi.json`` need none:
 they hold no study's data. The study list holds only the studies the token may read.
 
@@ -36,11 +36,11 @@ holds no parse slot. A long trajectory read as JSON is written in those processe
 Swagger UI 5, which renders FastAPI's OpenAPI 3.1; redoc is off): the page loads nothing from elsewhere.
 
 Errors are JSON ``{"detail": ..., "code": ...}``: 400 ``bad_request`` for a body that is not JSON (or not
-MBW1) at all, 401/403 as above, 404 ``not_found`` for an unknown study or trial, 409 ``conflict`` (or
-``study_finished``) when a request contradicts the stored state, 413 ``too_large``, 415, 422 ``invalid`` for
-a body that does not validate or does not fit the study, 429 ``too_many_requests`` with ``Retry-After`` when a
-study has as many asks queued (or trials running) as it may, 500 ``internal``. A request that fails changes
-nothing.
+MBW1) at all, an empty one included, on every route alike (pydantic's parser decides: :class:`JsonBodyRoute`),
+401/403 as above, 404 ``not_found`` for an unknown study or trial, 409 ``conflict`` (or ``study_finished``)
+when a request contradicts the stored state, 413 ``too_large``, 415, 422 ``invalid`` for a body that does not
+validate or does not fit the study, 429 ``too_many_requests`` with ``Retry-After`` when a study has as many
+asks queued (or trials running) as it may, 500 ``internal``. A request that fails changes nothing.
 """
 
 from __future__ import annotations
@@ -56,13 +56,15 @@ from pathlib import Path as PathLib
 from typing import Any
 
 import anyio
+import pydantic_core
 from fastapi import Depends, FastAPI, Path, Query, Request, Security
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import JSONResponse, Response
+from fastapi.routing import APIRoute
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
-from pydantic import ValidationError
+from pydantic import BaseModel, Field, ValidationError
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
@@ -85,6 +87,7 @@ from mboa.client.schema import (
 )
 from mboa.client.wire import MAX_HEADER_BYTES, WireError, decode_tell, encode_tell, header_steps, read_header
 from mboa.service.auth import Authenticator, Forbidden, Principal, Unauthorized
+from mboa.service.dashboard import add_dashboard
 from mboa.service.json_work import parse_json_tell, trajectory_json, validation_problems
 from mboa.service.studies import (
     MAX_REQUEST_BYTES,
@@ -116,14 +119,16 @@ TELL_PATH = re.compile(r"/v1/studies/[^/]+/trials/[^/]+/tell")
 DOCS_ASSETS = "/docs/assets"
 
 _ERRORS = {
-    400: "the body cannot be parsed at all (code `bad_request`)",
+    400: "the body is not JSON at all (code `bad_request`): empty, cut off, not UTF-8, not one JSON document",
     401: "no bearer token, or an unknown one (code `unauthorized`)",
     403: "the token may not do this, or the trial's secret is missing or wrong (code `forbidden`)",
     404: "no such study or trial (code `not_found`)",
-    409: "contradicts the stored state (code `conflict`), or the study's max_trials is spent (`study_finished`)",
+    409: "contradicts the stored state (code `conflict`), or the study's max_trials is spent (`study_finished`); "
+    "also a study another server on the same store serves",
     413: "the body is over its limit (code `too_large`): a tell's follows from the study's episode length",
     415: "a POST body that is not application/json (code `unsupported_media_type`)",
-    422: "the body does not validate or does not fit the study (code `invalid`); nothing was changed",
+    422: "the body (or the path or query) does not validate, or does not fit the study (code `invalid`); "
+    "nothing was changed",
     429: "too many asks queued or trials running in the study (code `too_many_requests`): ask again after "
     "the Retry-After header's seconds",
 }
@@ -140,6 +145,13 @@ def errors(*codes: int) -> dict:
 
 StudyName = Path(pattern=STUDY_NAME_PATTERN, description="the study's name")
 TrialId = Path(ge=0, description="the trial's id")
+
+
+class DeletedStudy(BaseModel):
+    """The reply to ``DELETE /v1/studies/{name}``."""
+
+    deleted: str = Field(description="the name of the study deleted")
+    trials: int = Field(description="how many trials it had (deleted with it, and their trajectories)")
 
 
 # -- ASGI middleware ----------------------------------------------------------------------------------------
@@ -331,6 +343,46 @@ def validation_reply(problems: list[dict], where: tuple = ()) -> JSONResponse:
     return JSONResponse({"detail": detail, "code": "invalid"}, status_code=422)
 
 
+EMPTY_BODY = "the body is empty: send a JSON object"
+
+
+def unparseable(body: bytes) -> str | None:
+    """Why a body is not JSON at all (the detail of a 400 ``bad_request``), or None when it is one JSON
+    document. Parsed by pydantic's parser, which the tell's body and every Zenoh payload go through too, so
+    the same bytes get the same answer on every route and transport."""
+    if not body.strip():
+        return EMPTY_BODY
+    try:
+        pydantic_core.from_json(body, cache_strings=False)
+    except ValueError as error:
+        return f"the body is not JSON: {error}"
+    return None
+
+
+class JsonBodyRoute(APIRoute):
+    """A route whose JSON body model FastAPI validates, with the body checked by :func:`unparseable`
+    first: 400 ``bad_request`` for one that is not JSON at all (FastAPI itself answers an empty body 422,
+    and takes bodies pydantic's parser refuses: a byte-order mark, unpaired surrogates). A JSON body that
+    does not validate stays 422. Routes without a body model (the tell reads its own) are left as they are.
+    """
+
+    def get_route_handler(self):
+        handler = super().get_route_handler()
+        if self.body_field is None:
+            return handler
+
+        async def checked(request: Request) -> Response:
+            try:
+                problem = unparseable(await request.body())  # kept by the request for FastAPI's own parse
+            except ClientDisconnect:
+                problem = "the body was cut off"
+            if problem is not None:
+                return JSONResponse({"detail": problem, "code": "bad_request"}, status_code=400)
+            return await handler(request)
+
+        return checked
+
+
 class BodyProblems(Exception):
     """A tell body that pydantic refused (its errors), answered by :func:`validation_reply`."""
 
@@ -406,6 +458,8 @@ def parse_tell(body: bytes, binary: bool) -> TellRequest:
     """The TellRequest of a body: WireError (binary) or BodyProblems (JSON) when it is not a valid one."""
     if binary:
         return decode_tell(body)
+    if not body.strip():
+        raise WireError(400, EMPTY_BODY)
     try:
         return TellRequest.model_validate_json(body)
     except ValidationError as error:
@@ -493,6 +547,7 @@ def create_app(
         docs_url=None,
         redoc_url=None,
     )
+    app.router.route_class = JsonBodyRoute
     app.add_middleware(BodyLimit)
     app.add_middleware(MediaTypes)
     if allowed_hosts is not None:
@@ -599,17 +654,30 @@ def create_app(
     @app.get("/v1/studies", tags=["studies"], response_model=list[StudySummary], responses=errors(401, 403))
     def list_studies(principal: Principal = allowed_to("read", study_in_path=False)):
         """The studies this token may read."""
-        return [studies.summary(name) for name in studies.names() if principal.allows("read", name)]
+        return studies.summaries(lambda name: principal.allows("read", name))
 
     @app.get(
         "/v1/studies/{name}",
         tags=["studies"],
         response_model=StudyView,
-        responses=errors(401, 403, 404, 422),
+        responses=errors(401, 403, 404, 409, 422),
         dependencies=[reads],
     )
     def get_study(name: str = StudyName):
         return studies.view(name)
+
+    @app.delete(
+        "/v1/studies/{name}",
+        tags=["studies"],
+        response_model=DeletedStudy,
+        responses=errors(401, 403, 404, 409, 422),
+        dependencies=[allowed_to("admin")],
+    )
+    def delete_study(name: str = StudyName):
+        """Delete the study with all its trials and trajectories (an admin token's action); its name can then
+        be created again, with any spec. Its queued and computing asks are answered 404, and so is every
+        later request of it or of its trials. The reply says how many trials went with it."""
+        return DeletedStudy(deleted=name, trials=studies.delete(name))
 
     # -- a worker's requests ---------------------------------------------------------------------------------
     @app.post(
@@ -728,7 +796,7 @@ def create_app(
         tags=["trials"],
         response_model=list[Trial],
         response_model_by_alias=True,
-        responses=errors(401, 403, 404, 422),
+        responses=errors(401, 403, 404, 409, 422),
         dependencies=[reads],
     )
     def list_trials(
@@ -740,7 +808,7 @@ def create_app(
     @app.get(
         "/v1/studies/{name}/trials/{trial_id}",
         **TRIAL_REPLY,
-        responses=errors(401, 403, 404, 422),
+        responses=errors(401, 403, 404, 409, 422),
         dependencies=[reads],
     )
     def get_trial(name: str = StudyName, trial_id: int = TrialId):
@@ -756,7 +824,7 @@ def create_app(
                 f"prefers {BINARY_TYPE}, in the binary MBW1 form (mboa.client.wire.decode_trajectory)",
                 "content": {BINARY_TYPE: {"schema": {"type": "string", "format": "binary"}}},
             },
-            **errors(401, 403, 404, 422),
+            **errors(401, 403, 404, 409, 422),
         },
         dependencies=[reads],
     )
@@ -778,7 +846,7 @@ def create_app(
     @app.get(
         "/v1/studies/{name}/best",
         **TRIAL_REPLY,
-        responses=errors(401, 403, 404, 422),
+        responses=errors(401, 403, 404, 409, 422),
         dependencies=[reads],
     )
     def best(name: str = StudyName):
@@ -792,7 +860,7 @@ def create_app(
         "/v1/studies/{name}/diagnostics",
         tags=["studies"],
         response_model=ModelDiagnostics,
-        responses=errors(401, 403, 404, 422),
+        responses=errors(401, 403, 404, 409, 422),
         dependencies=[reads],
     )
     def diagnostics(name: str = StudyName):
@@ -801,6 +869,7 @@ def create_app(
         asks' beta (eq. 16); and warnings in plain sentences."""
         return studies.diagnostics(name)
 
+    add_dashboard(app, studies, reads)
     _document_tell_body(app)
     return app
 

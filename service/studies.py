@@ -47,7 +47,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -215,6 +215,9 @@ class PendingAsk:
     lease_seconds: float
     request_id: str | None = None
     future: Future = field(default_factory=Future)
+    # Set (under the study's queue_lock) by the one answer its future gets: a deletion answers the asks of
+    # its study at once, also those being computed, whose own answer then comes too late and is dropped.
+    answered: bool = False
 
 
 @dataclass
@@ -261,6 +264,11 @@ class StudyState:
     loaded_at: float = 0.0
     retired_counts: dict[str, int] = field(default_factory=dict)
     retired_best: TrialRecord | None = None
+    # Deleted (Studies.delete): set under ``lock`` and ``queue_lock`` once the store no longer has the
+    # study. Every later request of it is StudyNotFound and nothing of it is written again. ``batch`` is
+    # the batch of asks being computed (guarded by queue_lock), which a deletion answers at once.
+    deleted: bool = False
+    batch: list[PendingAsk] = field(default_factory=list)
 
     @property
     def trials(self) -> dict[int, TrialRecord]:
@@ -539,8 +547,12 @@ class Studies:
         A long-running server's memory then follows its active studies, not every trial it ever had."""
         trimmed = []
         for name in list(self._studies):
-            state = self._studies[name]
+            state = self._studies.get(name)
+            if state is None:  # deleted meanwhile
+                continue
             with state.lock:
+                if state.deleted:
+                    continue
                 read_back = state.retired and state._trials is not None
                 if read_back and time.monotonic() - state.loaded_at < read_back_seconds:
                     continue
@@ -588,7 +600,56 @@ class Studies:
         return state
 
     def names(self) -> list[str]:
-        return sorted(self._studies, key=lambda n: self._studies[n].created_at)
+        studies = list(self._studies.items())  # one snapshot: a study may be deleted while this sorts
+        return [name for name, _ in sorted(studies, key=lambda item: item[1].created_at)]
+
+    def summaries(self, allowed: Callable[[str], bool] = lambda name: True) -> list[StudySummary]:
+        """The summaries of the studies whose names ``allowed`` takes, oldest first (one deleted while this
+        runs is left out)."""
+        summaries = []
+        for name in self.names():
+            if allowed(name):
+                with suppress(StudyNotFound):
+                    summaries.append(self.summary(name))
+        return summaries
+
+    def delete(self, name: str) -> int:
+        """Delete a study with all its trials and trajectories, from the store (one transaction) and from
+        memory, and release its claim: the name can then be created again, with any spec. Returns how many
+        trials it had.
+
+        Its queued asks and those being computed are answered with StudyNotFound at once and its
+        suggestion computed ahead is cancelled; a member of a batch that finishes computing afterwards is
+        dropped, not written. Every later request of the study or of one of its trials (a tell, heartbeat
+        or fail of a trial that was running) is StudyNotFound, and the lease watcher passes it by.
+
+        Raises
+        ------
+        StudyNotFound
+            No such study.
+        Conflict
+            Another server serves it: delete it there.
+        """
+        with self._lock:  # no create of the same name until it is gone
+            state = self.get(name)
+            with state.lock:  # no write of the study is under way (each is made under its lock)
+                trials = self.store.delete_study(name)  # when this raises, nothing has changed
+                with state.queue_lock:
+                    state.deleted = True
+                    waiting, state.pending = state.pending + state.batch, []
+                if state.prefetch is not None:
+                    self._cancel_prefetch(state)
+                state.prefetch_wanted = False
+                del self._studies[name]
+            self.store.release_study(name)
+        gone = self._deleted(state)
+        self._answer([(pending, gone) for pending in waiting if not pending.future.done()], state)
+        log.info("delete study=%s trials=%s", name, trials)
+        return state.n_trials() if trials is None else trials
+
+    @staticmethod
+    def _deleted(state: StudyState) -> StudyNotFound:
+        return StudyNotFound(f"study {state.spec.name!r} was deleted")
 
     def summary(self, name: str) -> StudySummary:
         state = self.get(name)
@@ -611,6 +672,8 @@ class Studies:
 
     # -- trials --------------------------------------------------------------------------------------------
     def _trial(self, state: StudyState, trial_id: int) -> TrialRecord:
+        if state.deleted:
+            raise self._deleted(state)
         trial = state.trials.get(trial_id)
         if trial is None:
             raise TrialNotFound(f"study {state.spec.name!r} has no trial {trial_id}")
@@ -676,6 +739,8 @@ class Studies:
         """
         state = self.get(name)
         check_lease(lease_seconds)
+        if state.deleted:
+            raise self._deleted(state)
         if state.retired:  # finished for good: a repeated ask gets its trial, any other the budget's refusal
             answer: Future = Future()
             with state.lock:
@@ -686,6 +751,8 @@ class Studies:
             return answer
         pending = PendingAsk(worker_id, lease_seconds, request_id)
         with state.queue_lock:
+            if state.deleted:  # deleted since the check above: nothing would answer this ask
+                raise self._deleted(state)
             if request_id is not None:
                 earlier = self._earlier_ask(state, request_id)
                 if earlier is not None:
@@ -755,15 +822,24 @@ class Studies:
         """One batch: reserve ids and snapshot under the lock, then compute each member outside it and commit
         it under it, so the first ask of a batch is answered as soon as its theta is known."""
         batch = [pending for pending in batch if pending.future.set_running_or_notify_cancel()]
+        with state.queue_lock:
+            state.batch = batch
         try:
             self._serve_batches(state, batch)
         finally:
+            with state.queue_lock:
+                state.batch = []
             with state.lock:
                 self._batch_committed(state)
 
     def _serve_batches(self, state: StudyState, batch: list[PendingAsk]) -> None:
         while batch:
+            if state.deleted:  # its asks were answered by the deletion
+                self._answer([(pending, self._deleted(state)) for pending in batch], state)
+                return
             with state.lock:
+                if state.deleted:
+                    continue
                 state.computing = True
                 self._expire(state, self.clock())
                 limit, refused = state.spec.max_trials, []
@@ -837,9 +913,12 @@ class Studies:
 
     @staticmethod
     def _answer(answers: list[tuple[PendingAsk, TrialRecord | BaseException]], state: StudyState) -> None:
-        """Set the asks' futures; a request id of an ask that failed may be asked with again."""
+        """Set the asks' futures, each once (an ask a deletion answered is passed over); a request id of an
+        ask that failed may be asked with again."""
         with state.queue_lock:
+            answers = [(pending, answer) for pending, answer in answers if not pending.answered]
             for pending, _ in answers:
+                pending.answered = True
                 if pending.request_id is not None and state.asking.get(pending.request_id) is pending.future:
                     del state.asking[pending.request_id]
         for pending, answer in answers:
@@ -859,6 +938,8 @@ class Studies:
     ) -> TrialRecord | BaseException | None:
         """Make one member of a batch a running trial, store first. Returns the trial, the store's error
         (nothing changed), or None when the study took a trial the batch did not know of. Holds the lock."""
+        if state.deleted:  # computed for a study that is gone: nothing of it is written
+            return self._deleted(state)
         if (
             suggestion.key != max(state.trials, default=-1) + 1
             or self._is_running(state, suggestion.theta)
@@ -954,6 +1035,8 @@ class Studies:
         if not np.all(np.isfinite(theta)) or np.abs(theta).max() > 1.0:
             raise InvalidRequest("theta must be finite and inside the search box [-1, 1]^d")
         with state.lock:
+            if state.deleted:
+                raise self._deleted(state)
             if request_id is not None and request_id in state.requests:
                 return state.trials[state.requests[request_id]]
             self._check_budget(state)
@@ -1130,6 +1213,8 @@ class Studies:
         """Fail every running trial held by a worker that is gone (e.g. its Zenoh liveliness token)."""
         state = self.get(name)
         with state.lock:
+            if state.deleted:
+                return []
             held = [t for t in state.trials.values() if t.state == "running" and t.worker_id == worker_id]
             for trial in held:
                 self._end(state, trial, "failed", f"worker {worker_id} is gone")
@@ -1175,7 +1260,7 @@ class Studies:
     def _start_prefetch(self, state: StudyState) -> None:
         """Compute the next ask's suggestion in the background, on a snapshot of the optimizer (deferred to
         the end of a batch being computed: see ``StudyState.computing``)."""
-        if self._prefetcher is None or state.finished():
+        if self._prefetcher is None or state.deleted or state.finished():
             state.prefetch = None
             return
         if state.computing:
@@ -1238,9 +1323,11 @@ class Studies:
         """Fail every running trial whose lease has run out; their thetas are asked again."""
         expired = []
         for name in list(self._studies):
-            state = self._studies[name]
+            state = self._studies.get(name)
+            if state is None:  # deleted meanwhile
+                continue
             with state.lock:
-                if not state.retired:  # nothing runs in a retired study
+                if not state.retired and not state.deleted:  # nothing runs in a retired study
                     expired += self._expire(state, self.clock())
         return expired
 

@@ -9,6 +9,7 @@ query key                                   payload                             
 mboa/studies                                none                                 list of StudySummary
 mboa/studies/{name}                         none                                 StudyView
 mboa/studies/{name}/create                  StudySpec (its name is {name})       StudyView (new or same)
+mboa/studies/{name}/delete                  none                                 {"deleted": name, "trials": n}
 mboa/studies/{name}/ask                     AskRequest, or none                  Trial (running, its secret)
 mboa/studies/{name}/add                     AddTrialRequest                      Trial (running, its secret)
 mboa/studies/{name}/best                    none                                 Trial (404 while none)
@@ -43,7 +44,9 @@ Authentication: a query's attachment is the UTF-8 ``Bearer <token>``, the HTTP `
 with tokens configured (``mboa serve --token-file``) every query needs one: 401 without it or with an
 unknown token, before anything else is looked at. Then the token's role and studies must allow the
 operation: ``read`` for the study list (which shows only the studies the token may read), a study, its
-trials, best and trajectories; ``create`` for create; ``run`` for ask, add, tell, heartbeat and fail.
+trials, best and trajectories; ``create`` for create; ``run`` for ask, add, tell, heartbeat and fail;
+``admin`` for delete (``Studies.delete``: the study, its trials and trajectories; its asks waiting are
+answered 404, and so is every later query of it).
 Who may reach the key space at all is the Zenoh router's business (user/password, TLS and an
 access-control list: ``deploy/zenoh/``).
 
@@ -130,6 +133,7 @@ TRIAL_STATES = ("running", "complete", "failed", "abandoned")
 # The action (mboa.service.auth) each operation needs; a key's last chunk names the operation.
 STUDY_ACTIONS = {
     "create": "create",
+    "delete": "admin",
     "ask": "run",
     "add": "run",
     "best": "read",
@@ -378,8 +382,7 @@ class ZenohBridge:
             raise QueryError(413, "too_large", f"payload over {MAX_REQUEST_BYTES} bytes")
         if not parts:
             self.authenticator.authorize(principal, "read")
-            names = [name for name in self.studies.names() if principal.allows("read", name)]
-            return _json([self.studies.summary(name) for name in names])
+            return _json(self.studies.summaries(lambda name: principal.allows("read", name)))
         name, rest = parts[0], parts[1:]
         if not is_study_name(name):
             raise QueryError(422, "invalid", f"invalid study name {name!r}")
@@ -409,6 +412,8 @@ class ZenohBridge:
                 raise QueryError(422, "invalid", f"the spec's name {spec.name!r} is not the key's {name!r}")
             studies.create(spec)
             return _json(studies.view(name))
+        if operation == "delete":
+            return json.dumps({"deleted": name, "trials": studies.delete(name)}).encode(), _JSON
         if operation == "ask":
             request = _parse(AskRequest, payload, AskRequest())
             future = studies.ask_future(name, request.worker_id, request.lease_seconds, request.request_id)

@@ -131,16 +131,36 @@ def test_a_malformed_json_body_is_400_bad_request(server):
         f"/v1/studies/pole/trials/{trial['id']}/heartbeat",
         f"/v1/studies/pole/trials/{trial['id']}/fail",
     ]:
-        for body in (b"{return: 1", b'{"return": 1.0', b"\xff\xfe", b"[1, 2"):
+        # Not JSON at all, as pydantic's parser (the tell's and Zenoh's) reads it, on every route alike: cut
+        # off, not UTF-8, empty, a byte-order mark, an unpaired surrogate, trailing bytes.
+        unparseable = (
+            b"{return: 1",
+            b'{"return": 1.0',
+            b"\xff\xfe",
+            b"[1, 2",
+            b"",
+            b"  \n",
+            b"\xef\xbb\xbf{}",
+            b'{"worker_id": "\\ud800"}',
+            b"{} {}",
+        )
+        for body in unparseable:
             reply = httpx.post(f"{server.url}{path}", content=body, headers=JSON)
             assert reply.status_code == 400, f"{path} {body!r}: {reply.status_code} {reply.text[:200]}"
             assert reply.json()["code"] == "bad_request"
+            assert isinstance(reply.json()["detail"], str) and "\n" not in reply.json()["detail"]
+        # JSON that is not a valid body stays 422, on every route.
+        for body in (b"[]", b"null", b"NaN", b'"text"'):
+            reply = httpx.post(f"{server.url}{path}", content=body, headers=JSON)
+            assert reply.status_code == 422, f"{path} {body!r}: {reply.status_code} {reply.text[:200]}"
+            assert reply.json()["code"] == "invalid"
     tell = f"{server.url}/v1/studies/pole/trials/{trial['id']}/tell"
     reply = httpx.post(tell, content=b'{"return": NaN}', headers=JSON)
     assert reply.status_code == 422 and reply.json()["code"] == "invalid", "JSON that parses but is invalid"
     assert reply.json()["detail"][0]["loc"] == ["body", "return"]
-    reply = httpx.post(tell, content=b"MBW1\x05\x00\x00\x00{nope", headers=BINARY)
-    assert reply.status_code == 400 and reply.json()["code"] == "bad_request", reply.text
+    for body in (b"MBW1\x05\x00\x00\x00{nope", b"", b"MBW1"):
+        reply = httpx.post(tell, content=body, headers=BINARY)
+        assert reply.status_code == 400 and reply.json()["code"] == "bad_request", (body, reply.text)
     assert [t["state"] for t in trials(server.url, "pole")] == ["running"]
 
 

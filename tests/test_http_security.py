@@ -188,11 +188,13 @@ def test_cross_site_posts_without_a_json_content_type_are_415_and_change_nothing
 def test_ask_heartbeat_and_fail_take_a_json_body_and_refuse_none(server):
     create(server.url, small_spec())
     reply = httpx.post(f"{server.url}/v1/studies/pole/ask", headers=JSON)
-    assert reply.status_code == 422 and reply.json()["code"] == "invalid", "an ask needs a body ({})"
+    assert reply.status_code == 400 and reply.json()["code"] == "bad_request", "an ask needs a body ({})"
     trial = ask(server.url, "pole")
     for operation in ("heartbeat", "fail"):
         reply = httpx.post(f"{server.url}/v1/studies/pole/trials/{trial['id']}/{operation}", headers=JSON)
-        assert reply.status_code == 422, f"{operation} without a body: {reply.status_code}"
+        assert (reply.status_code, reply.json()["code"]) == (400, "bad_request"), (
+            f"{operation} without a body"
+        )
     reply = httpx.post(
         f"{server.url}/v1/studies/pole/trials/{trial['id']}/fail", json={"secret": trial["secret"]}
     )
