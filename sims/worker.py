@@ -25,9 +25,10 @@ first. The server's token comes from ``--token-file PATH`` (a file holding the o
 password, TLS) for ``--zenoh``.
 
 Errors are one line on stderr. Exit codes: 0 the episodes are done (or the study is finished); 1 the
-server refused (no such study without ``--create``, a token without the right, a spec that conflicts with
-the study's) or failed for good; 2 a wrong argument or input file (the spec, its fit to the environment,
-the token file, the spool); 3 no server answered within ``--wait-for-server``; 130 Ctrl-C.
+server refused a request during the run for good; 2 a wrong argument or input, found before the first
+episode (an option, the spec file, its fit to the environment, the token file, the spool, or the server's
+refusal to start: no such study without ``--create``, a token it does not accept, a spec that conflicts
+with the study's); 3 no server answered within ``--wait-for-server``; 130 Ctrl-C.
 """
 
 from __future__ import annotations
@@ -234,20 +235,20 @@ def _gym_env(args: argparse.Namespace, spec: StudySpec):
 
 
 def _server_refused(error: ServiceError, args: argparse.Namespace, address: str) -> str:
-    """One line for a refusal of the server before the first episode, saying what to do."""
+    """One line for a refusal of the server before the first episode (with its reply), saying what to do."""
     if error.status == 401:
-        return f"the server at {address} refused the token ({error.detail}): give --token-file PATH or MBOA_TOKEN"
+        return f"the server at {address} refused the token ({error}): give --token-file PATH or MBOA_TOKEN"
     if error.status == 403:
-        return f"the server at {address} forbids this token to run study {args.study} ({error.detail})"
+        return f"the server at {address} forbids this token to run study {args.study} ({error})"
     if error.status == 404:
         return (
-            f"no study {args.study} at {address}: add --create to create it from the preset, or: mboa study "
-            f"create --preset {args.task} --name {args.study}"
+            f"no study {args.study} at {address} ({error}): add --create to create it from the preset, or: "
+            f"mboa study create --preset {args.task} --name {args.study}"
         )
     if error.status == 409:
         return (
-            f"study {args.study} exists with a different spec ({error.detail}): use another --study, or delete "
-            f"it with: mboa study delete {args.study}"
+            f"study {args.study} exists with a different spec ({error}): use another --study, or delete it "
+            f"with: mboa study delete {args.study}"
         )
     return f"the server at {address} refused: {error}"
 
@@ -371,9 +372,9 @@ def _main(args: argparse.Namespace) -> int:
     except NeverReached as error:
         print(f"mboa worker: {error}", file=sys.stderr)
         return 3
-    except ServiceError as error:
+    except ServiceError as error:  # the study, token or spec given is wrong: bad input, as before the start
         print(f"mboa worker: {_server_refused(error, args, address)}", file=sys.stderr)
-        return 1
+        return 2
     except (ValueError, OSError) as error:
         print(f"mboa worker: {error}", file=sys.stderr)
         return 2
