@@ -14,7 +14,8 @@ Each entry names its holder (unique), its role and either the SHA-256 hex digest
 ``worker`` token may touch; an ``admin`` token touches every study, so it takes no ``studies``.
 
 Roles and actions: ``read`` may ``read`` (the GET routes and queries); ``worker`` may also ``create`` a
-study and ``run`` it (ask, add, tell, heartbeat, fail); ``admin`` may do everything, ``admin`` included.
+study and ``run`` it (ask, add, tell, heartbeat, fail); ``admin`` may do everything, the ``admin`` action
+included, which deleting a study needs.
 
 The presented token is hashed and its digest compared with :func:`hmac.compare_digest` against every stored
 digest, without stopping at a match: the time taken does not depend on which token matched, on how many

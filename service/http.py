@@ -651,7 +651,7 @@ def create_app(
             return JSONResponse(view.model_dump(mode="json", by_alias=True), status_code=200)
         return view
 
-    @app.get("/v1/studies", tags=["studies"], response_model=list[StudySummary], responses=errors(401, 403))
+    @app.get("/v1/studies", tags=["studies"], response_model=list[StudySummary], responses=errors(401))
     def list_studies(principal: Principal = allowed_to("read", study_in_path=False)):
         """The studies this token may read."""
         return studies.summaries(lambda name: principal.allows("read", name))

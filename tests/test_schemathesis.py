@@ -75,6 +75,8 @@ def test_schemathesis_finds_no_server_error_and_every_error_is_json(server_facto
     config = schemathesis.Config.from_dict({"output": {"sanitization": {"enabled": False}}})
     schema = schemathesis.openapi.from_url(f"{server.url}/openapi.json", config=config)
     operations = [result.ok() for result in schema.get_all_operations()]
+    # Deleting a study last: the cases of every other operation run on the studies and trials that exist.
+    operations.sort(key=lambda operation: operation.method.upper() == "DELETE")
     assert len(operations) >= 10, [op.label for op in operations]
     targets = make_studies(server.url)
     session = requests.Session()
