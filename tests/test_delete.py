@@ -15,11 +15,17 @@ import httpx
 import pytest
 
 from mboa.client import Client, ServiceError, ZenohClient
+from mboa.client.schema import InitialDesign
 from mboa.service.auth import new_token, token_entry
 from mboa.service.store import SQLiteStore
 from mboa.service.studies import Limits, Studies, StudyNotFound
 from mboa.sims.cartpole import preset
 from tests.conftest import episode, free_zenoh_endpoint, secret_of, small_spec
+
+
+def quick_spec(name: str = "pole", **changes):
+    """A cart-pole study whose every ask is a random theta of its initial design: nothing to compute."""
+    return small_spec(name, initial_design=InitialDesign(n_random=1000), **changes)
 
 
 def rows(db_path, table: str, study: str) -> int:
@@ -42,16 +48,17 @@ def _no_token_in_the_environment(monkeypatch):
 
 def test_a_deleted_study_is_gone_its_name_free_and_a_restart_does_not_bring_it_back(server_factory):
     server = server_factory()
-    spec = small_spec()
+    spec = quick_spec()
     with Client(server.url) as client:
         study = client.create_study(spec)
         told = study.ask(worker_id="w1")
         study.tell(told, *episode(spec, told.theta))
         running = study.ask(worker_id="w2")
-        other = client.create_study(small_spec("other", algorithm="boa", model=None))
+        other = client.create_study(quick_spec("other", algorithm="boa", model=None))
         kept = other.ask()
         other.tell(kept, *episode(spec, kept.theta))
 
+        assert rows(server.db_path, "trajectories", "pole") == 1
         reply = httpx.delete(f"{server.url}/v1/studies/pole")
         assert (reply.status_code, reply.json()) == (200, {"deleted": "pole", "trials": 2})
         assert refused(client.get_study, "pole").status == 404
@@ -72,7 +79,7 @@ def test_a_deleted_study_is_gone_its_name_free_and_a_restart_does_not_bring_it_b
         assert rows(server.db_path, "trials", "pole") == rows(server.db_path, "trajectories", "pole") == 0
 
         # The same name with another spec: a new study, trial ids from 0.
-        recreated = client.create_study(small_spec(algorithm="boa", model=None, max_trials=3))
+        recreated = client.create_study(quick_spec(algorithm="boa", model=None, max_trials=3))
         assert recreated.spec.algorithm == "boa"
         first = recreated.ask()
         assert first.id == 0 and first.secret != running.secret
@@ -103,7 +110,7 @@ def test_only_an_admin_token_may_delete_and_zenoh_deletes_as_http_does(server_fa
     path.write_text(json.dumps({"tokens": entries}))
     path.chmod(0o600)
     server = server_factory(zenoh_endpoint=free_zenoh_endpoint(), extra_args=("--token-file", str(path)))
-    spec = small_spec()
+    spec = quick_spec()
     with (
         Client(server.url, token=tokens["robots"]) as worker,
         ZenohClient(server.zenoh_endpoint, token=tokens["robots"]) as zenoh_worker,
@@ -115,7 +122,7 @@ def test_only_an_admin_token_may_delete_and_zenoh_deletes_as_http_does(server_fa
         told = study.ask(worker_id="w1")
         study.tell(told, *episode(spec, told.theta))
         running = study.ask(worker_id="w1")
-        worker.create_study(small_spec("pole-2"))
+        worker.create_study(quick_spec("pole-2"))
         for client in (worker, zenoh_worker, reader):
             error = refused(client.delete_study, "pole")
             assert (error.status, error.code) == (403, "forbidden"), error
@@ -129,7 +136,7 @@ def test_only_an_admin_token_may_delete_and_zenoh_deletes_as_http_does(server_fa
         error = refused(study.tell, running, *episode(spec, running.theta))
         assert (error.status, error.code) == (404, "not_found"), "a Zenoh tell of the deleted study's trial"
         assert refused(study.heartbeat, running).status == 404
-        recreated = zenoh_worker.create_study(small_spec(algorithm="boa", model=None))
+        recreated = zenoh_worker.create_study(quick_spec(algorithm="boa", model=None))
         assert recreated.ask(worker_id="w1").id == 0
         assert worker.get_study("pole").spec.algorithm == "boa", "HTTP sees the study Zenoh created"
         assert http_admin.delete_study("pole-2") == 0
@@ -212,16 +219,16 @@ def test_on_postgresql_a_delete_releases_the_claim_for_another_server(postgres_s
     """Two servers on one database: the second cannot create a study the first serves; once the first has
     deleted it, the second creates it (with another spec) and serves it."""
     first, second = postgres_server_factory(), postgres_server_factory()
-    spec = small_spec()
+    spec = quick_spec()
     with Client(first.url) as one, Client(second.url) as two:
         study = one.create_study(spec)
         trial = study.ask()
         study.tell(trial, *episode(spec, trial.theta))
-        held = refused(two.create_study, small_spec(algorithm="boa", model=None))
+        held = refused(two.create_study, quick_spec(algorithm="boa", model=None))
         assert held.status == 409 and "another server" in str(held.detail), held
         assert refused(two.delete_study, "pole").status == 404, "the second server does not serve it"
         assert one.delete_study("pole") == 1
-        recreated = two.create_study(small_spec(algorithm="boa", model=None))
+        recreated = two.create_study(quick_spec(algorithm="boa", model=None))
         assert recreated.ask().id == 0
         error = refused(one.create_study, spec)
         assert error.status == 409 and "another server" in str(error.detail), "the second one holds it now"
