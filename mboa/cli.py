@@ -385,8 +385,8 @@ def _paper_doc() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from mboa import study_command
     from mboa.bench import demo
-    from mboa.client import study_command
     from mboa.service.store import copy as store_copy
     from mboa.sims import worker
 

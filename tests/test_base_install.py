@@ -116,3 +116,16 @@ def test_a_worker_from_the_base_install_runs_episodes_against_a_server(base_inst
         trials = client.get_study("base-install").trials(state="complete")
     assert [t.id for t in trials] == [line["trial"] for line in lines]
     assert [t.return_ for t in trials] == pytest.approx([line["return"] for line in lines])
+    # mboa study runs from the base install too; plot names the extra it needs.
+    listed = subprocess.run(
+        [str(base_install / "mboa"), "study", "list", "--json", "--http", server.url],
+        cwd=tmp_path, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert listed.returncode == 0, listed.stderr
+    assert [(s["name"], s["n_complete"]) for s in json.loads(listed.stdout)] == [("base-install", 3)]
+    plotted = subprocess.run(
+        [str(base_install / "mboa"), "study", "plot", "base-install", "--out", "p.png", "--http", server.url],
+        cwd=tmp_path, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert plotted.returncode == 2 and "pip install 'mboa[plot]'" in plotted.stderr, plotted.stderr
+    assert "Traceback" not in plotted.stderr and not (tmp_path / "p.png").exists()
