@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import json
 import os
 import re
+import shlex
 import subprocess
 import sys
 
+import httpx
+
 from mboa.client.http import Client
-from tests.conftest import ROOT
+from tests.conftest import ROOT, free_port, free_zenoh_endpoint, wait_until_healthy
 
 README_URL = "http://127.0.0.1:8080"
 
@@ -47,3 +51,59 @@ def test_the_server_example_runs_against_a_server(server, tmp_path):
     printed = re.match(r"id=(\d+) ", result.stdout)
     assert printed, f"study.best() should print a trial, got {result.stdout!r}"
     assert int(printed.group(1)) == max(trials, key=lambda t: t.return_).id
+
+
+def _shell_blocks() -> list[str]:
+    return re.findall(r"```sh\n(.*?)```", (ROOT / "README.md").read_text(), re.S)
+
+
+def _mboa(line: str) -> list[str]:
+    words = shlex.split(line)
+    assert words[0] == "mboa", line
+    return [sys.executable, "-m", "mboa", *words[1:]]
+
+
+def test_the_quick_start_runs_as_written(tmp_path):
+    """The quick start's two commands (the server's address moved by MBOA_HTTP, the worker's by the URL,
+    3 episodes instead of 10), then its `mboa study` commands, which find the server through MBOA_URL."""
+    start, then = _shell_blocks()[:2]
+    serve, worker = start.strip().splitlines()
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    env = {
+        **os.environ,
+        "PYTHONUNBUFFERED": "1",
+        "MBOA_HTTP": f"127.0.0.1:{port}",
+        "MBOA_ZENOH_LISTEN": free_zenoh_endpoint(),
+        "MBOA_URL": url,
+    }
+    env.pop("MBOA_TOKEN_FILE", None)
+    log_path = tmp_path / "serve.log"
+    with open(log_path, "w") as log:
+        server = subprocess.Popen(_mboa(serve), cwd=tmp_path, env=env, stdout=log, stderr=log)
+    try:
+        wait_until_healthy(url, server, log_path)
+        assert README_URL in worker and "--episodes 10" in worker
+        command = _mboa(worker.replace(README_URL, url).replace("--episodes 10", "--episodes 3"))
+        ran = subprocess.run(command, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+        assert ran.returncode == 0, ran.stderr
+        episodes = [json.loads(line) for line in ran.stdout.splitlines()]
+        assert [e["trial"] for e in episodes] == [0, 1, 2]
+        assert httpx.get(f"{url}/", follow_redirects=True).text.count("<html") == 1  # the dashboard
+        best, plot = then.strip().splitlines()
+        shown = subprocess.run(
+            _mboa(best), cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120
+        )
+        assert shown.returncode == 0, shown.stderr
+        top = max(episodes, key=lambda e: e["return"])
+        assert shown.stdout.startswith(f"trial {top['trial']}: return {top['return']:.1f}\ntheta: [")
+        drawn = subprocess.run(
+            _mboa(plot), cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120
+        )
+        assert drawn.returncode == 0, drawn.stderr
+        assert (tmp_path / "pole.png").read_bytes().startswith(b"\x89PNG")
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+    assert (tmp_path / "mboa.db").exists()  # the default store, in the directory it was started in
+    assert " tell study=pole trial=2 " in log_path.read_text()
