@@ -1,6 +1,6 @@
 """The rollout-worker command: run a benchmark task, or any Gymnasium environment, against a study.
 
-    mboa worker --task cartpole --study NAME (--http URL | --zenoh ENDPOINT) [--episodes N] [--create]
+    mboa worker --task cartpole --study NAME (--http URL | --zenoh ENDPOINT | $MBOA_URL) [--episodes N] [--create]
     mboa worker --gym CartPole-v1 --spec docs/specs/cartpole-v1.json --study NAME --zenoh tcp/HOST:7447
 
 With ``--gym`` the study is created from ``--spec`` (its name replaced by ``--study``) when it does not
@@ -63,9 +63,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     source.add_argument("--gym", metavar="ENV_ID", help="a Gymnasium environment id, e.g. CartPole-v1")
     parser.add_argument("--spec", metavar="SPEC.json", help="the StudySpec for --gym (JSON file)")
     parser.add_argument("--study", required=True, help="the study's name")
-    server = parser.add_mutually_exclusive_group(required=True)
-    server.add_argument("--http", metavar="URL", help="the server over HTTP, e.g. http://127.0.0.1:8080")
-    server.add_argument("--zenoh", metavar="ENDPOINT", help="the server over Zenoh, e.g. tcp/127.0.0.1:7447")
+    server = parser.add_mutually_exclusive_group()
+    server.add_argument(
+        "--http", metavar="URL", help="the server over HTTP, e.g. http://127.0.0.1:8080 (default $MBOA_URL)"
+    )
+    server.add_argument(
+        "--zenoh",
+        metavar="ENDPOINT",
+        help="the server over Zenoh, e.g. tcp/127.0.0.1:7447 (default $MBOA_URL)",
+    )
     parser.add_argument(
         "--episodes", type=int, default=None, help="stop after this many episodes of this worker"
     )
@@ -169,7 +175,16 @@ class UsageError(Exception):
 
 
 def _check_arguments(args: argparse.Namespace, worker_id: str) -> None:
-    """UsageError for what would otherwise fail later (or with a traceback): names, numbers, option pairs."""
+    """UsageError for what would otherwise fail later (or with a traceback): names, numbers, option pairs.
+    Without --http and --zenoh, the server is $MBOA_URL (an http:// URL or a Zenoh endpoint)."""
+    if args.http is None and args.zenoh is None:
+        address = os.environ.get("MBOA_URL", "").strip()
+        if not address:
+            raise UsageError("which server? give --http URL or --zenoh ENDPOINT, or set MBOA_URL")
+        if address.startswith(("http://", "https://")):
+            args.http = address
+        else:
+            args.zenoh = address
     if args.gym and not args.spec:
         raise UsageError("--gym needs --spec SPEC.json (the study's policy and model)")
     if args.spec and not args.gym:
@@ -302,13 +317,13 @@ def _first_contact(args: argparse.Namespace, address: str, load, sleep=time.slee
                 client.close()
             raise NeverReached(
                 f"no MBOA server answers at {address} ({reason}) after {waited:.0f} s: start one with: "
-                "mboa serve (or point --http or --zenoh at one)"
+                "mboa serve (or point --http, --zenoh or MBOA_URL at one)"
             )
         if last_report is None:
             until = "for ever" if limit is None else f"up to {limit:g} s (--wait-for-server)"
             print(
                 f"mboa worker: no MBOA server answers at {address} ({reason}): start one with: mboa serve "
-                f"(or point --http or --zenoh at one); waiting for it {until}, Ctrl-C to stop",
+                f"(or point --http, --zenoh or MBOA_URL at one); waiting for it {until}, Ctrl-C to stop",
                 file=sys.stderr,
                 flush=True,
             )

@@ -183,3 +183,20 @@ def test_the_progress_bar_is_drawn_on_a_terminal_only(server, tmp_path):
     assert plain.returncode == 0, plain.stderr
     assert len(plain.stdout.splitlines()) == 2
     assert "episode/s" not in plain.stderr and "best=" not in plain.stderr
+
+
+def test_without_http_or_zenoh_the_server_is_mboa_url(monkeypatch):
+    def run(*arguments: str) -> subprocess.CompletedProcess:
+        out, err = io.StringIO(), io.StringIO()
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            code = main(["worker", "--task", "acrobot", "--study", "s", *arguments])
+        return subprocess.CompletedProcess([], code, out.getvalue(), err.getvalue())
+
+    monkeypatch.delenv("MBOA_URL", raising=False)
+    one_line(run(), 2, "give --http URL or --zenoh ENDPOINT, or set MBOA_URL")
+    nowhere = f"http://127.0.0.1:{free_port()}"
+    monkeypatch.setenv("MBOA_URL", nowhere)
+    result = run("--wait-for-server", "0")
+    assert result.returncode == 3 and nowhere in result.stderr.strip().splitlines()[-1], result.stderr
+    monkeypatch.setenv("MBOA_URL", "127.0.0.1:8080")  # no scheme: taken as a Zenoh endpoint, which it is not
+    one_line(run(), 2)
