@@ -71,6 +71,12 @@ def token_from_environment(token: str | None) -> str | None:
     return token if token is not None else (os.environ.get("MBOA_TOKEN") or None)
 
 
+def address_from_environment(address: str | None) -> str | None:
+    """The server to connect to: ``address``, or else the ``MBOA_URL`` environment variable (an http:// URL
+    or a Zenoh endpoint, as :func:`connect` takes), or None."""
+    return address if address is not None else (os.environ.get("MBOA_URL", "").strip() or None)
+
+
 def new_request_id() -> str:
     """A random request id for one ask (a uuid4 in hex)."""
     return uuid.uuid4().hex

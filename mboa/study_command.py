@@ -50,7 +50,13 @@ from typing import Any
 from pydantic import ValidationError
 
 from mboa.client.schema import StudySpec, Trial
-from mboa.client.study import ServiceClient, ServiceError, ServiceUnavailableError, connect
+from mboa.client.study import (
+    ServiceClient,
+    ServiceError,
+    ServiceUnavailableError,
+    address_from_environment,
+    connect,
+)
 from mboa.client.wire import is_study_name
 
 DEFAULT_URL = "http://127.0.0.1:8080"
@@ -242,7 +248,7 @@ def _address(args: argparse.Namespace) -> str:
                 f"--zenoh needs a Zenoh endpoint such as tcp/127.0.0.1:7447, got {args.zenoh!r}", 2
             )
         return args.zenoh
-    return os.environ.get("MBOA_URL") or DEFAULT_URL
+    return address_from_environment(None) or DEFAULT_URL
 
 
 def _token(args: argparse.Namespace) -> str | None:

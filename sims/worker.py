@@ -49,7 +49,7 @@ from pydantic import ValidationError
 
 from mboa.client.schema import AskRequest, StudySpec
 from mboa.client.spool import Spool, default_directory
-from mboa.client.study import ServiceError, ServiceUnavailableError, connect
+from mboa.client.study import ServiceError, ServiceUnavailableError, address_from_environment, connect
 from mboa.client.wire import is_study_name
 from mboa.client.worker import TRANSIENT_STATUSES, run_worker
 from mboa.sims import get_task, tasks
@@ -178,8 +178,8 @@ def _check_arguments(args: argparse.Namespace, worker_id: str) -> None:
     """UsageError for what would otherwise fail later (or with a traceback): names, numbers, option pairs.
     Without --http and --zenoh, the server is $MBOA_URL (an http:// URL or a Zenoh endpoint)."""
     if args.http is None and args.zenoh is None:
-        address = os.environ.get("MBOA_URL", "").strip()
-        if not address:
+        address = address_from_environment(None)
+        if address is None:
             raise UsageError("which server? give --http URL or --zenoh ENDPOINT, or set MBOA_URL")
         if address.startswith(("http://", "https://")):
             args.http = address

@@ -91,6 +91,19 @@ def trajectory_rows(db_path, study: str) -> int:
         return db.execute("SELECT COUNT(*) FROM trajectories WHERE study=?", (study,)).fetchone()[0]
 
 
+def one_line_error(result: subprocess.CompletedProcess, code: int, *fragments: str) -> str:
+    """A command's refusal: exit ``code``, one line on stderr holding each fragment, no traceback, nothing on
+    stdout. Returns the line."""
+    assert result.returncode == code, (result.returncode, result.stdout, result.stderr)
+    assert "Traceback" not in result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    for fragment in fragments:
+        assert fragment in lines[0], lines[0]
+    assert result.stdout == ""
+    return lines[0]
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

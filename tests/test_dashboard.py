@@ -224,7 +224,8 @@ def test_with_a_token_file_the_page_asks_for_a_token_and_then_works(serve, page,
     assert points(page, "return") == 0
     page.fill("#token-input", "not-a-token-of-this-server")
     page.click("#token-form button")
-    page.wait_for_function("document.getElementById('token-message').textContent.includes('refused')")
+    # A function, not an expression: Playwright polls an expression with eval, which the page's CSP refuses.
+    page.wait_for_function("() => document.getElementById('token-message').textContent.includes('refused')")
     assert page.is_visible("#token-form")
     page.fill("#token-input", reader)
     page.click("#token-form button")

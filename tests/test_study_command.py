@@ -21,7 +21,15 @@ import pytest
 
 from mboa.client import connect
 from mboa.service.auth import token_digest
-from tests.conftest import ROOT, episode, free_port, free_zenoh_endpoint, small_spec, start_server
+from tests.conftest import (
+    ROOT,
+    episode,
+    free_port,
+    free_zenoh_endpoint,
+    one_line_error,
+    small_spec,
+    start_server,
+)
 
 MBOA = str(ROOT / ".venv" / "bin" / "mboa")
 CARTPOLE_SPEC = ROOT / "docs" / "specs" / "cartpole-v1.json"
@@ -44,18 +52,6 @@ def mboa(*args: str, env: dict | None = None, timeout: float = 60) -> subprocess
         env=_environment(env),
         stdin=subprocess.DEVNULL,
     )
-
-
-def one_line_error(result: subprocess.CompletedProcess, code: int, *fragments: str) -> str:
-    """The refusal is one line on stderr, with exit ``code`` and each fragment, and nothing on stdout."""
-    assert result.returncode == code, (result.returncode, result.stdout, result.stderr)
-    assert "Traceback" not in result.stderr
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1, result.stderr
-    for fragment in fragments:
-        assert fragment in lines[0], lines[0]
-    assert result.stdout == ""
-    return lines[0]
 
 
 def in_process(*args: str) -> tuple[int, str, str]:

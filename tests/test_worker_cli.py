@@ -27,7 +27,7 @@ import pytest
 from mboa.cli import main
 from mboa.client import connect
 from mboa.sims import get_task
-from tests.conftest import ROOT, free_port
+from tests.conftest import ROOT, free_port, one_line_error
 
 MBOA = str(ROOT / ".venv" / "bin" / "mboa")
 CARTPOLE_SPEC = ROOT / "docs" / "specs" / "cartpole-v1.json"
@@ -39,16 +39,6 @@ def worker(*args: str, timeout: float = 120, **options) -> subprocess.CompletedP
     )
 
 
-def one_line(result: subprocess.CompletedProcess, code: int, *fragments: str) -> str:
-    assert result.returncode == code, (result.returncode, result.stdout, result.stderr)
-    assert "Traceback" not in result.stderr
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1, result.stderr
-    for fragment in fragments:
-        assert fragment in lines[0], lines[0]
-    return lines[0]
-
-
 def test_a_gym_spec_that_does_not_fit_is_refused_before_anything_is_created(server, tmp_path):
     spec = json.loads(CARTPOLE_SPEC.read_text())
     spec["policy"]["observation_size"] = 5
@@ -56,7 +46,7 @@ def test_a_gym_spec_that_does_not_fit_is_refused_before_anything_is_created(serv
     misfit = tmp_path / "misfit.json"
     misfit.write_text(json.dumps(spec))
     result = worker("--gym", "CartPole-v1", "--spec", str(misfit), "--study", "mis", "--http", server.url)
-    one_line(
+    one_line_error(
         result, 2, str(misfit), "does not fit --gym CartPole-v1", "observes 4 values", "observation_size is 5"
     )
     with connect(server.url) as client:
@@ -92,7 +82,7 @@ def test_wrong_arguments_are_one_line_before_any_server_is_asked(arguments, frag
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         code = main(["worker", *arguments])
-    one_line(subprocess.CompletedProcess([], code, out.getvalue(), err.getvalue()), 2, *fragments)
+    one_line_error(subprocess.CompletedProcess([], code, out.getvalue(), err.getvalue()), 2, *fragments)
 
 
 def test_a_wrong_argument_through_the_executable():
@@ -100,7 +90,7 @@ def test_a_wrong_argument_through_the_executable():
     result = worker(
         "--task", "cartpole", "--study", "s", "--lease-seconds", "1", "--http", nowhere, timeout=60
     )
-    one_line(result, 2, "--lease-seconds")
+    one_line_error(result, 2, "--lease-seconds")
 
 
 def _read_line(stream, timeout: float) -> str:
@@ -193,10 +183,10 @@ def test_without_http_or_zenoh_the_server_is_mboa_url(monkeypatch):
         return subprocess.CompletedProcess([], code, out.getvalue(), err.getvalue())
 
     monkeypatch.delenv("MBOA_URL", raising=False)
-    one_line(run(), 2, "give --http URL or --zenoh ENDPOINT, or set MBOA_URL")
+    one_line_error(run(), 2, "give --http URL or --zenoh ENDPOINT, or set MBOA_URL")
     nowhere = f"http://127.0.0.1:{free_port()}"
     monkeypatch.setenv("MBOA_URL", nowhere)
     result = run("--wait-for-server", "0")
     assert result.returncode == 3 and nowhere in result.stderr.strip().splitlines()[-1], result.stderr
     monkeypatch.setenv("MBOA_URL", "127.0.0.1:8080")  # no scheme: taken as a Zenoh endpoint, which it is not
-    one_line(run(), 2)
+    one_line_error(run(), 2)
