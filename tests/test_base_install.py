@@ -84,6 +84,15 @@ def test_the_base_install_imports_the_whole_client(base_install, tmp_path):
     result = _python(base_install, code, tmp_path)
     assert result.returncode == 0, result.stderr
     assert "Client" in result.stdout and "run_worker" in result.stdout
+    # The dashboard's pages, script and style are package data: an install holds them.
+    files = _python(
+        base_install,
+        "import importlib.resources as r; d = r.files('mboa.service') / 'dashboard'; "
+        "print(sorted(p.name for p in d.iterdir()))",
+        tmp_path,
+    )
+    assert files.returncode == 0, files.stderr
+    assert files.stdout.strip() == str(sorted(p.name for p in (ROOT / "service" / "dashboard").iterdir()))
 
 
 def test_serve_in_the_base_install_names_the_missing_extra(base_install, tmp_path):
