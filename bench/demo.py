@@ -253,8 +253,10 @@ def _print_line(record: DemoRecord, write=print) -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--task", default="cartpole", help="benchmark task")
-    parser.add_argument("--episodes", type=int, default=15)
+    from mboa.sims import tasks
+
+    parser.add_argument("--task", default="cartpole", choices=tasks(), help="benchmark task")
+    parser.add_argument("--episodes", type=int, default=15, help="episodes of the study (at least 1)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--algorithm", choices=["mboa", "boa"], default="mboa")
     parser.add_argument(
@@ -274,6 +276,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from tqdm import tqdm
+
+    if args.episodes < 1 or args.workers < 0:
+        print("mboa demo: --episodes must be at least 1 and --workers at least 0", file=sys.stderr)
+        return 2
 
     started = time.monotonic()
     # A bar of episodes on stderr, only on a terminal (disable=None); the table's lines go above it.

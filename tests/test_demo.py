@@ -71,3 +71,15 @@ def test_the_in_process_demo_prints_a_line_per_episode_and_the_ask_times():
     lines = result.stdout.strip().splitlines()
     assert len([line for line in lines if line.split() and line.split()[0].isdigit()]) == 3
     assert "median ask" in lines[-1] and "(expected improvement)" in lines[-1], lines[-1]
+
+
+def test_a_wrong_task_or_episode_count_is_one_line_not_a_traceback(capsys):
+    from mboa.cli import main
+
+    with pytest.raises(SystemExit) as exited:  # argparse's usage error
+        main(["demo", "--task", "nosuch"])
+    assert exited.value.code == 2
+    assert "invalid choice: 'nosuch'" in capsys.readouterr().err
+    assert main(["demo", "--episodes", "0"]) == 2
+    err = capsys.readouterr().err
+    assert err.strip().splitlines() == ["mboa demo: --episodes must be at least 1 and --workers at least 0"]
