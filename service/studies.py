@@ -9,6 +9,11 @@ for bookkeeping and store writes, never for an ask's computation (Algorithm 2, s
 rollouts of eq. 11, the GP fit of eq. 15-16 and DIRECT over expected improvement, eq. 5-6). So summaries,
 trial reads, heartbeats, fails and tells never wait behind an ask's computation.
 
+Memory. A study's trials are a :class:`~mboa.service.trial_table.TrialTable`: the open ones (running,
+failed, abandoned) in memory, the complete ones in the store, counted, with the best one kept; a request
+that names a complete trial (a replayed tell, a repeated ask, a read) reads it back. What a server holds
+per complete trial is then the optimizer's data and 16 bytes of request id (``RequestIndex``).
+
 Batched asks. Asks of one study are queued; a job of the ask executor serves one *batch* of the queue (every
 ask waiting when the batch starts joins it) and, if more have arrived, queues the next batch's job behind
 the other studies' jobs, so that studies take turns on the ask threads. A batch is computed in three steps:
@@ -71,6 +76,7 @@ from mboa.service.optimizer.diagnostics import model_diagnostics
 from mboa.service.optimizer.mboa import SAME_THETA_TOLERANCE, Suggestion, polish_budget
 from mboa.service.optimizer.models import EpisodeData
 from mboa.service.store import Store, StoredTrajectory, StudyExists, StudyHeld, TrialRecord
+from mboa.service.trial_table import RequestIndex, TrialTable
 
 log = logging.getLogger("mboa.studies")
 
@@ -222,14 +228,16 @@ class PendingAsk:
 
 @dataclass
 class StudyState:
-    """One study in memory. A *retired* study (finished, no trial running) keeps only its spec and its
-    counts: its trials and request ids are read back from the store when something needs them, and dropped
-    again by :meth:`Studies.trim_memory`; its optimizer is gone (a finished study is never asked again)."""
+    """One study in memory: its trials as a :class:`TrialTable` (the open ones whole, the complete ones in
+    the store), the request ids of its asks, and its optimizer. A *retired* study (finished, no trial
+    running) keeps its spec and its table: its request ids are read back from the store when a repeated ask
+    needs them, and dropped again by :meth:`Studies.trim_memory`; its optimizer is gone (a finished study is
+    never asked again)."""
 
     spec: StudySpec
     created_at: float
     optimizer: Optimizer | None
-    _trials: dict[int, TrialRecord] | None = field(default_factory=dict)
+    table: TrialTable
     lock: threading.RLock = field(default_factory=threading.RLock)
     # Bumped by every change the optimizer sees; a suggestion computed ahead is valid for one version.
     version: int = 0
@@ -250,20 +258,17 @@ class StudyState:
     queue_lock: threading.Lock = field(default_factory=threading.Lock)
     # Request id -> trial id of every ask that carried one (rebuilt from the trials' info on start), and the
     # future of an ask with a request id that is queued or computing. Both guarded by queue_lock.
-    _requests: dict[str, int] | None = field(default_factory=dict)
+    _requests: RequestIndex | None = field(default_factory=RequestIndex)
     asking: dict[str, Future] = field(default_factory=dict)
     # Trial id -> how many tells and heartbeats of it have arrived and are not done: a lease never expires
     # under one of them. Guarded by queue_lock.
     arrivals: dict[int, int] = field(default_factory=dict)
     # The last ask's compute seconds: what Retry-After is based on.
     last_ask_seconds: float = 1.0
-    # Retirement: how the trials and request ids are read back from the store ((trials, requests)), when
-    # they last were, and the counts and best trial a summary gives while they are not in memory.
-    reload: Callable[[], tuple[dict[int, TrialRecord], dict[str, int]]] | None = None
+    # Retirement: how the request ids are read back from the store, and when they last were.
+    reload: Callable[[], RequestIndex] | None = None
     retired: bool = False
     loaded_at: float = 0.0
-    retired_counts: dict[str, int] = field(default_factory=dict)
-    retired_best: TrialRecord | None = None
     # Deleted (Studies.delete): set under ``lock`` and ``queue_lock`` once the store no longer has the
     # study. Every later request of it is StudyNotFound and nothing of it is written again. ``batch`` is
     # the batch of asks being computed (guarded by queue_lock), which a deletion answers at once.
@@ -271,44 +276,34 @@ class StudyState:
     batch: list[PendingAsk] = field(default_factory=list)
 
     @property
-    def trials(self) -> dict[int, TrialRecord]:
-        if self._trials is None:
-            self._read_back()
-        return self._trials
-
-    @trials.setter
-    def trials(self, trials: dict[int, TrialRecord]) -> None:
-        self._trials = trials
-
-    @property
-    def requests(self) -> dict[str, int]:
+    def requests(self) -> RequestIndex:
         if self._requests is None:
-            self._read_back()
+            with self.lock:
+                if self._requests is None:
+                    self._requests = self.reload()
+                    self.loaded_at = time.monotonic()
         return self._requests
 
     @requests.setter
-    def requests(self, requests: dict[str, int]) -> None:
+    def requests(self, requests: RequestIndex | None) -> None:
         self._requests = requests
 
-    def _read_back(self) -> None:
-        with self.lock:
-            if self._trials is None or self._requests is None:
-                self._trials, self._requests = self.reload()
-                self.loaded_at = time.monotonic()
+    def requested(self, request_id: str) -> TrialRecord | None:
+        """The trial an earlier ask with this request id created, or None."""
+        trial_id = self.requests.candidate(request_id)
+        trial = None if trial_id is None else self.table.get(trial_id)
+        if trial is None or json.loads(trial.info_json).get("request_id") != request_id:
+            return None  # none, or another request id of the same digest
+        return trial
 
     def n_trials(self) -> int:
-        return sum(self.retired_counts.values()) if self._trials is None else len(self._trials)
+        return len(self.table)
 
     def count(self, state: str) -> int:
-        if self._trials is None:
-            return self.retired_counts.get(state, 0)
-        return sum(1 for t in self._trials.values() if t.state == state)
+        return self.table.count(state)
 
     def best(self) -> TrialRecord | None:
-        if self._trials is None:
-            return self.retired_best
-        complete = [t for t in self._trials.values() if t.state == "complete"]
-        return max(complete, key=lambda t: t.value) if complete else None
+        return self.table.best()
 
     def finished(self) -> bool:
         limit = self.spec.max_trials
@@ -469,8 +464,8 @@ class Studies:
                 continue
             spec = StudySpec.model_validate_json(stored.spec_json)
             records = self.store.trials(spec.name)
-            state = StudyState(spec, stored.created_at, None, reload=self._reader(spec.name))
-            state.trials, state.requests = self._records(records)
+            state = StudyState(spec, stored.created_at, None, self._table(spec.name, records))
+            state.reload, state.requests = self._reader(spec.name), self._request_index(records)
             if self._retirable(state):  # finished: its trajectories are never read, it is never asked again
                 self._retire(state)
             else:
@@ -502,18 +497,20 @@ class Studies:
                 optimizer.abandon(t.id, requeue=True)
         return optimizer
 
-    @staticmethod
-    def _records(records: list[TrialRecord]) -> tuple[dict[int, TrialRecord], dict[str, int]]:
-        """A study's trials by id, and the trial of every request id its asks carried."""
-        requests = {}
-        for t in records:
-            request_id = json.loads(t.info_json).get("request_id")
-            if request_id is not None:
-                requests[request_id] = t.id
-        return {t.id: t for t in records}, requests
+    def _table(self, name: str, records: list[TrialRecord]) -> TrialTable:
+        """The study's trial table, reading a complete trial back from this server's store."""
+        return TrialTable(records, lambda trial_id: self.store.trial(name, trial_id))
 
-    def _reader(self, name: str) -> Callable[[], tuple[dict[int, TrialRecord], dict[str, int]]]:
-        return lambda: self._records(self.store.trials(name))
+    @staticmethod
+    def _request_index(records: list[TrialRecord]) -> RequestIndex:
+        """The trial of every request id a study's asks carried."""
+        pairs = ((json.loads(t.info_json).get("request_id"), t.id) for t in records)
+        return RequestIndex(
+            (request_id, trial_id) for request_id, trial_id in pairs if request_id is not None
+        )
+
+    def _reader(self, name: str) -> Callable[[], RequestIndex]:
+        return lambda: self._request_index(self.store.trials(name))
 
     # -- memory ----------------------------------------------------------------------------------------------
     @staticmethod
@@ -531,13 +528,8 @@ class Studies:
 
     @staticmethod
     def _retire(state: StudyState) -> None:
-        """Keep the counts and the best trial, drop the trials, request ids and optimizer (holds the lock)."""
-        trials = state.trials
-        counts: dict[str, int] = {}
-        for t in trials.values():
-            counts[t.state] = counts.get(t.state, 0) + 1
-        state.retired_counts, state.retired_best = counts, state.best()
-        state.trials = state.requests = None
+        """Drop the request ids and the optimizer; the table stays (holds the lock)."""
+        state.requests = None
         state.optimizer = None
         state.retired = True
 
@@ -553,7 +545,7 @@ class Studies:
             with state.lock:
                 if state.deleted:
                     continue
-                read_back = state.retired and state._trials is not None
+                read_back = state.retired and state._requests is not None
                 if read_back and time.monotonic() - state.loaded_at < read_back_seconds:
                     continue
                 if read_back or (not state.retired and self._retirable(state)):
@@ -586,7 +578,9 @@ class Studies:
             except StudyExists:
                 self.store.release_study(spec.name)
                 raise Conflict(f"a study named {spec.name!r} exists in the store") from None
-            state = StudyState(spec, now, Optimizer(spec), reload=self._reader(spec.name))
+            state = StudyState(
+                spec, now, Optimizer(spec), self._table(spec.name, []), reload=self._reader(spec.name)
+            )
             self._studies[spec.name] = state
             log.info("create study=%s algorithm=%s params=%d", spec.name, spec.algorithm, spec.n_params)
             return state, True
@@ -674,7 +668,7 @@ class Studies:
     def _trial(self, state: StudyState, trial_id: int) -> TrialRecord:
         if state.deleted:
             raise self._deleted(state)
-        trial = state.trials.get(trial_id)
+        trial = state.table.get(trial_id)
         if trial is None:
             raise TrialNotFound(f"study {state.spec.name!r} has no trial {trial_id}")
         return trial
@@ -744,8 +738,9 @@ class Studies:
         if state.retired:  # finished for good: a repeated ask gets its trial, any other the budget's refusal
             answer: Future = Future()
             with state.lock:
-                if request_id is not None and request_id in state.requests:
-                    answer.set_result(state.trials[state.requests[request_id]])
+                earlier = None if request_id is None else state.requested(request_id)
+                if earlier is not None:
+                    answer.set_result(earlier)
                 else:
                     answer.set_exception(self._finished_error(state))
             return answer
@@ -779,11 +774,11 @@ class Studies:
         asking = state.asking.get(request_id)
         if asking is not None:
             return asking
-        trial_id = state.requests.get(request_id)
-        if trial_id is None:
+        trial = state.requested(request_id)
+        if trial is None:
             return None
         done: Future = Future()
-        done.set_result(state.trials[trial_id])
+        done.set_result(trial)
         return done
 
     @staticmethod
@@ -850,7 +845,7 @@ class Studies:
                 room = max(self.limits.max_running_trials - state.count("running"), 0)
                 refused += [(pending, self._running_error(state)) for pending in batch[room:]]
                 batch = batch[:room]
-                first_id = max(state.trials, default=-1) + 1
+                first_id = state.table.next_id
                 ids = list(range(first_id, first_id + len(batch)))
                 ahead = self._take_prefetch(state, first_id) if batch else None
                 snapshot = state.optimizer.snapshot() if ahead is None else ahead[1]
@@ -941,7 +936,7 @@ class Studies:
         if state.deleted:  # computed for a study that is gone: nothing of it is written
             return self._deleted(state)
         if (
-            suggestion.key != max(state.trials, default=-1) + 1
+            suggestion.key != state.table.next_id
             or self._is_running(state, suggestion.theta)
             or self._finished_error(state) is not None
         ):
@@ -953,10 +948,10 @@ class Studies:
             if parent is not None:
                 parent.requeued = False
             return error
-        state.trials[trial.id] = trial
+        state.table.put(trial)
         if pending.request_id is not None:
             with state.queue_lock:
-                state.requests[pending.request_id] = trial.id
+                state.requests.add(pending.request_id, trial.id)
         state.optimizer.adopt(suggestion)
         state.version += 1
         return trial
@@ -1011,7 +1006,7 @@ class Studies:
         )
         parent = None
         if suggestion.info.requeued_from is not None:
-            parent = state.trials[suggestion.info.requeued_from]
+            parent = state.table.get(suggestion.info.requeued_from)
             parent.requeued = True
         return trial, parent
 
@@ -1037,12 +1032,13 @@ class Studies:
         with state.lock:
             if state.deleted:
                 raise self._deleted(state)
-            if request_id is not None and request_id in state.requests:
-                return state.trials[state.requests[request_id]]
+            earlier = None if request_id is None else state.requested(request_id)
+            if earlier is not None:
+                return earlier
             self._check_budget(state)
             if state.count("running") >= self.limits.max_running_trials:
                 raise self._running_error(state)
-            trial_id = max(state.trials, default=-1) + 1
+            trial_id = state.table.next_id
             now = self.clock()
             info = {"source": "user", "lease_seconds": lease_seconds, "request_id": request_id}
             trial = TrialRecord(
@@ -1058,10 +1054,10 @@ class Studies:
             self.store.insert_trial(trial)
             state.optimizer.add_running(trial_id, theta)
             state.version += 1
-            state.trials[trial_id] = trial
+            state.table.put(trial)
             if request_id is not None:
                 with state.queue_lock:
-                    state.requests[request_id] = trial_id
+                    state.requests.add(request_id, trial_id)
             log_trial("ask", trial)
             return trial
 
@@ -1158,7 +1154,7 @@ class Studies:
             )
             stored = None if arrays is None else StoredTrajectory(*arrays, terminated)
             self.store.complete_trial(completed, stored)
-            state.trials[trial_id] = completed
+            state.table.put(completed)
             episode = None if arrays is None else EpisodeData(*arrays, terminated)
             if state.optimizer is None:  # retired: the store has the episode, and nothing is asked again
                 pass
@@ -1218,7 +1214,7 @@ class Studies:
         with state.lock:
             if state.deleted:
                 return []
-            held = [t for t in state.trials.values() if t.state == "running" and t.worker_id == worker_id]
+            held = [t for t in state.table.open_trials() if t.state == "running" and t.worker_id == worker_id]
             for trial in held:
                 self._end(state, trial, "failed", f"worker {worker_id} is gone")
             return held
@@ -1273,7 +1269,7 @@ class Studies:
             return
         if state.prefetch is not None:
             self._cancel_prefetch(state)  # computed for a state that is gone
-        trial_id = max(state.trials, default=-1) + 1
+        trial_id = state.table.next_id
         snapshot = state.optimizer.snapshot()
         control = AheadControl()
         future = self._prefetcher.submit(
@@ -1312,7 +1308,7 @@ class Studies:
             arriving = set(state.arrivals)
         expired = [
             t
-            for t in state.trials.values()
+            for t in state.table.open_trials()
             if t.state == "running"
             and t.lease_deadline is not None
             and t.lease_deadline < now
@@ -1335,11 +1331,15 @@ class Studies:
         return expired
 
     def trials(self, name: str, state_filter: str | None = None) -> list[TrialRecord]:
+        """The study's trials in id order (with ``state_filter``, those in that state): the store's rows,
+        read without the study's lock, with the open trials as they are in memory afterwards."""
         state = self.get(name)
+        stored = self.store.trials(state.spec.name)
         with state.lock:
-            return [
-                t for _, t in sorted(state.trials.items()) if state_filter is None or t.state == state_filter
-            ]
+            if state.deleted:
+                raise self._deleted(state)
+            trials = state.table.merged(stored)
+        return [t for t in trials if state_filter is None or t.state == state_filter]
 
     def trial(self, name: str, trial_id: int) -> TrialRecord:
         state = self.get(name)
@@ -1361,8 +1361,7 @@ class Studies:
         correlation of m(theta) at ask time with the returns, the last betas), computed like an ask, off
         the server's threads, on its completed trials and their stored episodes."""
         state = self.get(name)
-        with state.lock:
-            trials = sorted(state.trials.values(), key=lambda t: t.id)
+        trials = self.trials(name)
         complete = sorted((t for t in trials if t.state == "complete"), key=lambda t: (t.completed_at, t.id))
         stored = self.store.trajectories(name)
         with_episode = [t for t in complete if stored.get(t.id) is not None]

@@ -1,5 +1,6 @@
 """Finished studies leave memory (Studies.trim_memory): a retired study answers every read, replayed tell,
-repeated ask and late tell exactly as before, from the store, and holds almost nothing in between. Real
+repeated ask and late tell exactly as before, from the store, and holds almost nothing in between (its
+complete trials were never in memory: service/trial_table.py; its optimizer and request ids go). Real
 SQLite files, the real optimizer (cart-pole preset, small budgets)."""
 
 from __future__ import annotations
@@ -56,10 +57,11 @@ def test_a_finished_study_is_retired_and_answers_as_before(opened):
     before = (studies.summary("p"), views(studies, "p"), view(studies.best("p")), view(studies.trial("p", 2)))
     assert studies.trim_memory() == ["p"]  # the open study stays as it is
     state = studies.get("p")
-    assert state.retired and state.optimizer is None and state._trials is None and state._requests is None
+    assert state.retired and state.optimizer is None and state._requests is None
+    assert state.table.open_trials() == []  # no trial of it in memory
     assert studies.get("open").optimizer is not None
     assert studies.summary("p") == before[0]  # from the counts kept, nothing read back
-    assert state._trials is None
+    assert state._requests is None
     assert (views(studies, "p"), view(studies.best("p")), view(studies.trial("p", 2))) == before[1:]
     last = trials[-1]
     record = studies.trial("p", last.id)
@@ -70,7 +72,7 @@ def test_a_finished_study_is_retired_and_answers_as_before(opened):
     assert studies.ask("p", request_id=f"req-p-{2:06d}").id == trials[2].id  # a repeated ask: its trial
     with pytest.raises(StudyFinished):
         studies.ask("p", request_id="a-new-request-000001")
-    assert studies.trim_memory(read_back_seconds=0.0) == ["p"] and state._trials is None  # dropped again
+    assert studies.trim_memory(read_back_seconds=0.0) == ["p"] and state._requests is None  # dropped again
     assert studies.summary("p") == before[0]
 
 
@@ -86,7 +88,7 @@ def test_a_late_tell_to_a_retired_study_is_stored_and_counted(opened):
     ret, trajectory = episode(lost.theta, seed=99)
     completed, replayed = studies.tell("p", lost.id, ret, trajectory, secret=secret_of(lost))
     assert not replayed and completed.state == "complete" and completed.value == ret
-    assert studies.trim_memory(read_back_seconds=0.0) == ["p"]
+    assert studies.trim_memory(read_back_seconds=0.0) == []  # the tell read nothing back to drop
     summary = studies.summary("p")
     assert (summary.n_trials, summary.n_complete, summary.n_running) == (4, 4, 0)
     assert studies.trial("p", lost.id).value == ret
@@ -108,7 +110,8 @@ def test_a_restarted_server_loads_finished_studies_retired(opened, tmp_path):
 
 
 def test_retiring_frees_what_finished_studies_held(opened):
-    """Ten finished BOA studies of 80 trials: retired, they hold under a tenth of the memory they did."""
+    """Ten finished BOA studies of 80 trials: retired, each holds about what its spec and best trial take
+    (under 12 kB), whatever its number of trials, and a fraction of what it held while it was open."""
     studies = opened(prefetch=False)
     spec = preset(name="b", algorithm="boa", model=None, initial_design={"n_random": 80}, max_trials=80)
     gc.collect()
@@ -126,5 +129,5 @@ def test_retiring_frees_what_finished_studies_held(opened):
     finally:
         tracemalloc.stop()
     assert held > 10 * 80 * 500, f"the studies held only {held} bytes: the measure is wrong"
-    assert left < held / 10, f"retired studies still hold {left} of {held} bytes"
+    assert left < 10 * 12_000 and left < held / 3, f"retired studies still hold {left} of {held} bytes"
     assert np.isfinite(studies.summary("b3").best_return)

@@ -227,6 +227,10 @@ def test_everything_written_is_read_back_equal_after_reopening(url):
         assert got[1].terminated is True and got[2].terminated is False and got[0].terminated is None
         assert got[3].requeued is True and got[4].requeued is False and got[4].requeued_from == 3
         assert [record_fields(t) for t in again.trials("other")] == [record_fields(boa_trial)]
+        for written in (running, one, two, failed, requeued):  # one trial by its id: the same record
+            assert record_fields(again.trial("pole", written.id)) == record_fields(written)
+        assert record_fields(again.trial("other", 0)) == record_fields(boa_trial)
+        assert again.trial("pole", 5) is None and again.trial("nobody", 0) is None
 
         trajectories = again.trajectories("pole")
         assert sorted(trajectories) == [1, 2]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import sqlite3
+import time
 
 import numpy as np
 import pytest
@@ -565,6 +566,13 @@ def test_the_ask_after_a_tell_takes_the_suggestion_computed_ahead_and_it_equals_
         ret, trajectory = episode(a.theta, seed=k)
         ahead.tell("p", a.id, ret, trajectory, secret=secret_of(a))
         cold.tell("p", c.id, ret, trajectory, secret=secret_of(c))
+        # A suggestion computed ahead that has not started when the ask comes is dropped (the ask computes
+        # it itself): wait for the prefetch thread to have taken it, which on a loaded machine can be late.
+        prefetch = ahead.get("p").prefetch
+        deadline = time.monotonic() + 10
+        while prefetch is not None and not (prefetch[2].running() or prefetch[2].done()):
+            assert time.monotonic() < deadline, "the prefetch never started"
+            time.sleep(0.001)
     ahead.close()
     cold.close()
 

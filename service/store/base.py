@@ -284,6 +284,10 @@ class Store(ABC):
     def trials(self, study: str) -> list[TrialRecord]: ...
 
     @abstractmethod
+    def trial(self, study: str, trial_id: int) -> TrialRecord | None:
+        """One trial, or None when the study has no trial of that id."""
+
+    @abstractmethod
     def trajectories(self, study: str) -> dict[int, StoredTrajectory]: ...
 
     @abstractmethod

@@ -286,6 +286,13 @@ class PostgresStore(Store):
             ).fetchall()
         return [trial_from_row(row) for row in rows]
 
+    def trial(self, study: str, trial_id: int) -> TrialRecord | None:
+        with self._pool.connection() as db:
+            row = db.execute(
+                f"SELECT {TRIAL_COLUMNS} FROM trials WHERE study=%s AND id=%s", (study, trial_id)
+            ).fetchone()
+        return None if row is None else trial_from_row(row)
+
     def trajectories(self, study: str) -> dict[int, StoredTrajectory]:
         with self._pool.connection() as db:
             rows = db.execute(

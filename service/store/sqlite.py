@@ -248,6 +248,13 @@ class SQLiteStore(Store):
             ).fetchall()
         return [trial_from_row(row) for row in rows]
 
+    def trial(self, study: str, trial_id: int) -> TrialRecord | None:
+        with self._lock:
+            row = self._db.execute(
+                f"SELECT {TRIAL_COLUMNS} FROM trials WHERE study=? AND id=?", (study, trial_id)
+            ).fetchone()
+        return None if row is None else trial_from_row(row)
+
     def trajectories(self, study: str) -> dict[int, StoredTrajectory]:
         with self._lock:
             rows = self._db.execute(
