@@ -102,7 +102,7 @@ class RequestIndex:
     the caller compares the trial's own request id; ids added while their digest was taken are kept whole.
     """
 
-    def __init__(self, pairs: Iterable[tuple[str, int]] = (), merge_every: int = 1024):
+    def __init__(self, pairs: Iterable[tuple[str, int]] = (), merge_every: int = 256):
         self._digests = np.empty(0, dtype=np.uint64)
         self._trial_ids = np.empty(0, dtype=np.int64)
         self._recent: dict[int, int] = {}

@@ -376,7 +376,11 @@ def test_a_store_failure_in_a_batch_answers_its_asks_with_the_error_and_changes_
         futures = [studies.ask_future("p") for _ in range(3)]
         studies.store.close()  # a real failure under the batch: every write now raises
     assert all(f.exception() is not None for f in futures)
-    assert {t.id: (t.state, t.requeued) for t in studies.trials("p")} == before
+    table = studies.get("p").table  # what the server holds (the store is closed): as it was
+    assert {t.id: (t.state, t.requeued) for t in table.open_trials()} == {
+        k: v for k, v in before.items() if v[0] != "complete"
+    }
+    assert table.count("complete") == 2 and table.next_id == len(before)
     optimizer = studies.get("p").optimizer
     assert optimizer.running == {} and [k for k, _ in optimizer.requeued] == [lost.id]
 

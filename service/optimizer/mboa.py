@@ -71,6 +71,7 @@ from mboa.service.optimizer.blas import one_blas_thread
 from mboa.service.optimizer.direct import direct_minimize
 from mboa.service.optimizer.gp import GPFit, GPPosterior, Hyperparameters, fit_gp, fixed_gp_fit
 from mboa.service.optimizer.models import EpisodeData
+from mboa.service.optimizer.observations import Observations
 from mboa.service.optimizer.polish import polish_minimize
 from mboa.service.optimizer.rollouts import draw_common_random_numbers, model_mean
 from mboa.service.optimizer.study_model import StudyModel
@@ -170,19 +171,12 @@ class Suggestion:
 
 
 @dataclass(frozen=True)
-class Observation:
-    theta: np.ndarray
-    value: float
-    episode: EpisodeData | None
-
-
-@dataclass(frozen=True)
 class OptimizerState:
     """An optimizer's state from its completed trial ``first`` on: the completed trials after it, the running
     and requeued thetas and the next free key (:meth:`Optimizer.state_since`)."""
 
     first: int
-    observations: tuple[Observation, ...]
+    observations: Observations
     running: dict[int, np.ndarray]
     requeued: list[tuple[int, np.ndarray]]
     next_key: int
@@ -380,7 +374,7 @@ class Optimizer:
         if self.model_based:
             # The features, termination rules and declared angles and limits of the model section.
             self._model = StudyModel.of(spec)
-        self._observations: list[Observation] = []
+        self._observations = Observations(self.d)
         self._running: dict[int, np.ndarray] = {}
         self._requeued: list[tuple[int, np.ndarray]] = []
         self._next_key = 0
@@ -409,8 +403,8 @@ class Optimizer:
         """The theta with the highest observed return, and that return."""
         if not self._observations:
             return None
-        best = max(self._observations, key=lambda o: o.value)
-        return best.theta.copy(), best.value
+        best = int(np.argmax(self._observations.values))  # the first of the highest
+        return self._observations.thetas[best].copy(), float(self._observations.values[best])
 
     def add_running(self, key: int, theta: np.ndarray) -> None:
         """Declare a running trial that this optimizer did not hand out (e.g. restored from a store)."""
@@ -430,7 +424,7 @@ class Optimizer:
             )
         # BOA with an se kernel uses returns only: its trajectories stay in the store, not here.
         kept = episode if self.spec.needs_trajectories else None
-        self._observations.append(Observation(self.policy.check_theta(theta).copy(), float(value), kept))
+        self._observations.append(self.policy.check_theta(theta), float(value), kept)
 
     def tell(self, key: int, value: float, trajectory: Trajectory | EpisodeData | None = None) -> None:
         """Complete the running trial ``key`` with its return and trajectory."""
@@ -448,12 +442,12 @@ class Optimizer:
     def snapshot(self) -> Optimizer:
         """An independent copy of the state, to compute suggestions in another thread.
 
-        Observations are shared (they are never modified); the containers that change are copied, and so
-        is the memo of the current data version.
+        The observations' arrays are shared (they are only appended to: observations.py); the containers
+        that change are copied, and so is the memo of the current data version.
         """
         copy = object.__new__(Optimizer)
         copy.__dict__.update(self.__dict__)
-        copy._observations = list(self._observations)
+        copy._observations = self._observations.snapshot()
         copy._running = dict(self._running)
         copy._requeued = list(self._requeued)
         copy._data = None if self._data is None else self._data.copy()
@@ -466,7 +460,7 @@ class Optimizer:
             raise ValueError(f"a replica cannot hold {first} of {self.n_complete} completed trials")
         return OptimizerState(
             first,
-            tuple(self._observations[first:]),
+            self._observations.since(first),
             dict(self._running),
             list(self._requeued),
             self._next_key,
@@ -600,8 +594,7 @@ class Optimizer:
     def _data_version_pinned(self) -> DataVersion:
         timings = {"model_fit": 0.0, "model_rollouts": 0.0, "gp_fit": 0.0}
         rng = np.random.default_rng([self.spec.seed, DATA_VERSION_STREAM, self.n_complete])
-        X = np.array([o.theta for o in self._observations])
-        y = np.array([o.value for o in self._observations])
+        X, y = self._observations.thetas, self._observations.values
         # One scale for the returns: their root mean square, or with gp.mean "constant" (whose c takes their
         # level) the root mean square about their mean.
         spread = y - np.mean(y) if self.spec.gp.mean == "constant" else y
@@ -620,9 +613,11 @@ class Optimizer:
         if self.uses_behaviour:
             started = time.perf_counter()
             # Each episode's terms are computed once and kept (the observations are only ever appended).
-            new = self._observations[len(self._episode_terms) :]
-            self._episode_terms = self._episode_terms + [episode_terms(self.policy, o.episode) for o in new]
-            episodes = [o.episode for o in self._observations]
+            episodes = self._observations.episodes
+            new = episodes[len(self._episode_terms) :]
+            self._episode_terms = self._episode_terms + [
+                episode_terms(self.policy, episode) for episode in new
+            ]
             behaviour = BehaviourKernel(TrajectoryLikelihood(self.policy, episodes, self._episode_terms), X)
             divergences = behaviour.divergence(behaviour.generating, behaviour.generating) / behaviour.unit
             timings["divergence"] = time.perf_counter() - started
@@ -809,13 +804,14 @@ class Optimizer:
         (:meth:`_fit_gp`). None for BOA."""
         if not self.model_based:
             return None
-        episodes = [o.episode for o in self._observations if o.episode is not None and len(o.episode.rewards)]
+        kept = [episode for episode in self._observations.episodes if episode is not None]
+        episodes = [episode for episode in kept if len(episode.rewards)]
         if not episodes:
             return None
         model_spec = self.spec.model
         started = time.perf_counter()
         model = self._model.learn(episodes)
-        initial_states = np.array([o.episode.states[0] for o in self._observations if o.episode is not None])
+        initial_states = np.array([episode.states[0] for episode in kept])
         draws = draw_common_random_numbers(
             rng, initial_states, self.policy, model_spec.rollouts, model_spec.horizon
         )
