@@ -12,13 +12,15 @@ One ``mboa serve`` process (HTTP and Zenoh on free loopback ports, SQLite in a t
   that run real cart-pole episodes, so model fits, rollouts and the prefetch compute throughout.
 
 ``--http-workers`` and ``--zenoh-workers`` threads (each with its own client from ``mboa.client.connect``;
-in a few worker processes, so that the load generator is not one GIL) run ask/tell loops for ``--seconds``.
+in a few worker processes, so that the load generator is not one GIL) run ask/tell loops for ``--warm-up``
+seconds and then ``--seconds`` more: the warm-up is the same load, in which the server's thread pools, its
+allocator's arenas and the first studies reach their working size; the RSS is judged after it.
 This process meanwhile samples the server's RSS (and the PSS of it with its child processes, the JSON
-parsers) every second (psutil) and
-times ``/healthz`` and a study read every 100 ms. Measured: errors of every kind, the longest time a worker
-went without completing a round trip (a deadlock shows as a worker stuck until the end), asks and tells per
-second, the RSS over time and its slope over the second half ("flat after warm-up"), the p50/p99/max of
-``/healthz`` and of the read, the server's CPU share, and that every acknowledged tell is in the server's
+parsers) every second (psutil) and times ``/healthz`` and a study read every 100 ms. Measured: errors of
+every kind, the longest time a worker went without completing a round trip (a deadlock shows as a worker
+stuck until the end), asks and tells per second, the RSS over time and its slope over the seconds after
+the warm-up ("flat after warm-up"; also per tell made in them), the p50/p99/max of ``/healthz`` and of the
+read (over the whole run), the server's CPU share, and that every acknowledged tell is in the server's
 counts at the end.
 
     python -m mboa.bench.soak --seconds 60 --http-workers 64 --zenoh-workers 16 --out docs/results/reliability.md
@@ -158,6 +160,7 @@ class Tally:
         self.examples: list[str] = []
         self.told: dict[str, set[int]] = {}
         self.longest_gap = 0.0
+        self.tells_warm = 0  # tells when the warm-up ended
         self.finished_studies = 0
         self.slow: list[tuple[float, str, str, float]] = []  # (start since go, operation, study, seconds)
         self.t0 = 0.0
@@ -201,8 +204,11 @@ def _worker_thread(kind, address, worker_id, lane, tally, go, stop, options) -> 
     study = None
     go.wait()
     last = tally.t0 = time.monotonic()
+    warm = tally.t0 + options["warm_up"]
     try:
         while not stop.is_set():
+            if warm is not None and time.monotonic() >= warm:
+                tally.tells_warm, warm = tally.tells, None
             try:
                 if study is None:
                     study = client.create_study(make_spec(generation))
@@ -265,7 +271,7 @@ def worker_process(kind, address, ids, lanes, options, go, results) -> None:
         thread.start()
     go.wait()
     go_here.set()
-    time.sleep(options["seconds"])
+    time.sleep(options["warm_up"] + options["seconds"])
     stop.set()
     stuck = 0
     deadline = time.monotonic() + 40  # a round trip under way ends within the clients' timeouts
@@ -279,6 +285,7 @@ def worker_process(kind, address, ids, lanes, options, go, results) -> None:
                 "transport": kind,
                 "asks": tally.asks,
                 "tells": tally.tells,
+                "tells_warm": tally.tells_warm,
                 "ask_seconds": tally.ask_seconds,
                 "tell_seconds": tally.tell_seconds,
                 "errors": dict(tally.errors),
@@ -362,14 +369,14 @@ def sample_server(
     return threads
 
 
-def rss_slope(samples: list[tuple[float, int]]) -> tuple[float, float]:
-    """(slope in MB per minute over the second half of the samples, the same over the whole run)."""
-    times = np.array([sample[0] for sample in samples]) / 60
+def rss_slope(samples: list[tuple[float, int]], after: float = 0.0) -> tuple[float, float]:
+    """(slope in MB per minute of a least-squares line through the samples from ``after`` seconds on, the
+    same through all of them)."""
+    times = np.array([sample[0] for sample in samples])
     mb = np.array([sample[1] for sample in samples]) / 2**20
-    half = len(samples) // 2
-    second = np.polyfit(times[half:], mb[half:], 1)[0] if len(samples) - half >= 3 else float("nan")
-    whole = np.polyfit(times, mb, 1)[0] if len(samples) >= 3 else float("nan")
-    return float(second), float(whole)
+    late = times >= after
+    fit = lambda t, y: float(np.polyfit(t / 60, y, 1)[0]) if len(t) >= 3 else float("nan")  # noqa: E731
+    return fit(times[late], mb[late]), fit(times, mb)
 
 
 # -- the run ---------------------------------------------------------------------------------------------
@@ -398,6 +405,7 @@ def run(args) -> dict:
                     client.create_study(cheap_spec(lane, 0, args.cheap_trials))
             options = {
                 "seconds": args.seconds,
+                "warm_up": args.warm_up,
                 "steps": args.steps,
                 "cheap_trials": args.cheap_trials,
                 "mboa_trials": args.mboa_trials,
@@ -429,11 +437,12 @@ def run(args) -> dict:
             # A bar of the soak's seconds on stderr, only on a terminal (disable=None): this process waits
             # for the workers' summaries a second at a time and moves the bar between the waits (as before,
             # it gives up when no summary came for seconds + 120 s).
-            bar = tqdm(total=round(args.seconds), desc="soak", unit="s", disable=None)
+            total = args.warm_up + args.seconds
+            bar = tqdm(total=round(total), desc="soak", unit="s", disable=None)
             started = time.monotonic()
             go.set()
             summaries, stuck, finished = [], 0, 0
-            patience = started + args.seconds + 120
+            patience = started + total + 120
             while finished < len(processes):
                 try:
                     item = results.get(timeout=1.0)
@@ -444,7 +453,7 @@ def run(args) -> dict:
                     if bar.n >= bar.total:
                         bar.set_postfix_str("waiting for the workers' summaries", refresh=False)
                     continue
-                patience = time.monotonic() + args.seconds + 120
+                patience = time.monotonic() + total + 120
                 if "stuck" in item:
                     stuck += item["stuck"]
                     finished += 1
@@ -452,7 +461,7 @@ def run(args) -> dict:
                     summaries.append(item)
             bar.update(bar.total - bar.n)
             bar.close()
-            elapsed = args.seconds
+            elapsed = total
             stop.set()
             for thread in samplers:
                 thread.join(timeout=35)
@@ -517,8 +526,10 @@ def report(args, result, argv) -> str:
         }
     mboa = [s for s in summaries if s["worker"].endswith("-mboa")]
     rss = samples.get("rss", [])
-    slope_second, slope_whole = rss_slope(rss) if rss else (float("nan"), float("nan"))
+    slope_late, slope_whole = rss_slope(rss, args.warm_up) if rss else (float("nan"), float("nan"))
     rss_mb = [sample[1] / 2**20 for sample in rss]
+    warm_mb = next((sample[1] / 2**20 for sample in rss if sample[0] >= args.warm_up), float("nan"))
+    late_tells = sum(s["tells"] - s["tells_warm"] for s in summaries)
     pss_mb = [sample[2] / 2**20 for sample in rss]
     health, read = samples.get("health", []), samples.get("read", [])
     longest_gap = max((s["longest_gap"] for s in summaries), default=float("nan"))
@@ -539,7 +550,8 @@ def report(args, result, argv) -> str:
         f"Command: `{command_line(MODULE, argv)}`",
         "",
         f"One server (HTTP and Zenoh, SQLite), {args.http_workers} HTTP and {args.zenoh_workers} Zenoh workers "
-        f"for {seconds:g} s, each a thread with its own client, {args.threads_per_process} to a worker process. "
+        f"for {args.warm_up:g} s of warm-up and {args.seconds:g} s after it, each a thread with its own client, "
+        f"{args.threads_per_process} to a worker process. "
         f"Cheap BOA studies ({args.lanes} lanes, {args.cheap_trials} trials a study, every tell with a "
         f"{args.steps}-step trajectory, asks inside the initial design); one MBOA cart-pole study (acquisition "
         f"budget 60, {args.mboa_trials} trials a study) worked by {len(mboa)} of the workers with real episodes."
@@ -574,12 +586,13 @@ def report(args, result, argv) -> str:
         f"| MBOA trials told | {sum(s['tells'] for s in mboa)} |",
         f"| asks + tells per second, all workers | {(sum(s['asks'] for s in summaries) + total_tells) / seconds:.0f} |",
         f"| studies at the end | {result['studies']} |",
-        f"| server RSS: start / peak / end (PSS with its parser processes: peak) | {rss_mb[0]:.0f} / "
-        f"{max(rss_mb):.0f} / {rss_mb[-1]:.0f} MB ({max(pss_mb):.0f} MB) |"
+        f"| server RSS: start / after the warm-up / peak / end (PSS with its parser processes: peak) | "
+        f"{rss_mb[0]:.0f} / {warm_mb:.0f} / {max(rss_mb):.0f} / {rss_mb[-1]:.0f} MB ({max(pss_mb):.0f} MB) |"
         if rss_mb
         else "| server RSS | not sampled |",
-        f"| RSS slope, second half (whole run) | {slope_second:+.1f} MB/min ({slope_whole:+.1f} MB/min); "
-        f"{slope_second * 2**20 / 60 / max(total_tells / seconds, 1e-9) / 1024:+.2f} KB per tell |",
+        f"| RSS slope after the warm-up (whole run); per tell after the warm-up | {slope_late:+.1f} MB/min "
+        f"({slope_whole:+.1f} MB/min); "
+        f"{slope_late * 2**20 / 60 / max(late_tells / args.seconds, 1e-9) / 1024:+.2f} KB per tell |",
         f"| /healthz p50 / p99 / max ({len(health)} samples; target p99 < 50 ms) | "
         f"{percentile_ms(health, 50):.1f} / {percentile_ms(health, 99):.1f} / "
         f"{max(health, default=float('nan')) * 1e3:.1f} ms |",
@@ -604,7 +617,10 @@ def report(args, result, argv) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seconds", type=float, default=60.0)
+    parser.add_argument("--seconds", type=float, default=60.0, help="seconds of load after the warm-up")
+    parser.add_argument(
+        "--warm-up", type=float, default=60.0, help="seconds of the same load before them (0: none)"
+    )
     parser.add_argument("--http-workers", type=int, default=64)
     parser.add_argument("--zenoh-workers", type=int, default=16)
     parser.add_argument("--threads-per-process", type=int, default=16)
@@ -637,6 +653,7 @@ def main(argv: list[str] | None = None) -> int:
             + ("" if args.mboa_workers else "-boa")
             + (f"-{args.cheap_trials}-trials" if args.cheap_trials != 1000 else "")
             + (f"-{args.seconds:g}-s" if args.seconds != 60 else "")
+            + (f"-warm-{args.warm_up:g}-s" if args.warm_up != 60 else "")
         )
         write_section(args.out, key, text)
     return 0
