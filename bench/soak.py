@@ -545,7 +545,8 @@ def report(args, result, argv) -> str:
             f", studies of {args.cheap_trials} trials finishing throughout"
             if args.cheap_trials != 1000
             else ""
-        ),
+        )
+        + (f", after a warm-up of {args.warm_up:g} s" if args.warm_up != 60 else ""),
         "",
         f"Command: `{command_line(MODULE, argv)}`",
         "",
