@@ -186,7 +186,7 @@ def test_a_replica_from_states_equals_the_optimizer_it_follows():
 def test_an_open_study_holds_about_its_data_per_complete_trial(studies):
     """Open BOA studies of 4 parameters (every ask a random theta, every tell a 25-step episode and a
     request id; not retired): after 3000 complete trials they hold under 150 bytes each, where a trial
-    record with its info, a request id in a dict and an observation object took about 1.4 kB."""
+    record with its info, a request id in a dict and an observation object took about 1.5 kB."""
     spec = preset(name="b", algorithm="boa", model=None, initial_design={"n_random": 1000}, max_trials=1000)
     ret, trajectory = episode(np.zeros(4), seed=0)
 
