@@ -540,8 +540,9 @@ def case_slow_study(server: Server) -> Outcome:
         slow, note = _slow_spec(None), ""
         created = create(http, slow)
         if created.status_code >= 400:  # the default acquisition budget is over the limit: take a smaller one
-            note = f"rollouts 400 with the default budget 400: {reply_of(created)}; measured with budget 60. "
-            slow = _slow_spec(60)
+            # 400 rollouts x 1000 steps x (50 + the polish's 12 points) is just under the default limit.
+            note = f"rollouts 400 with the default budget 400: {reply_of(created)}; measured with budget 50. "
+            slow = _slow_spec(50)
             created = create(http, slow)
             if created.status_code >= 400:
                 return Outcome("MBOA study with rollouts 400", f"create: {reply_of(created)}", note)
