@@ -15,7 +15,6 @@ import argparse
 import gc
 import json
 import platform
-import subprocess
 import sys
 import tempfile
 import tracemalloc
@@ -42,24 +41,15 @@ def mboa_spec(name: str, trials: int):
     return preset(name=name, initial_design={"n_random": trials}, max_trials=trials)
 
 
-def episode(steps: int, seed: int):
-    from mboa.client.schema import Trajectory
-
-    rng = np.random.default_rng(seed)
-    rewards = rng.uniform(0, 1, steps)
-    trajectory = Trajectory.from_arrays(
-        rng.uniform(-0.05, 0.05, (steps + 1, 4)), rng.uniform(-1, 1, (steps, 1)), rewards, False
-    )
-    return float(np.sum(rewards)), trajectory
-
-
 def held_per_trial(make_spec, trials: int, steps: int) -> float:
+    from mboa.bench.soak import random_trajectory
     from mboa.service.store import open_store
     from mboa.service.studies import Studies
 
     with tempfile.TemporaryDirectory(prefix="mboa-memory-") as tmp:
         studies = Studies(open_store(f"sqlite:///{Path(tmp) / 'm.db'}"), prefetch=False)
-        value, trajectory = episode(steps, 0)
+        trajectory = random_trajectory(steps, 0)
+        value = float(np.sum(trajectory.arrays()[2]))  # the return: its rewards' sum
 
         def complete(name: str, n: int) -> None:
             studies.create(make_spec(name, n))
@@ -81,23 +71,14 @@ def held_per_trial(make_spec, trials: int, steps: int) -> float:
     return held / trials
 
 
-def git_commit() -> str:
-    try:
-        head = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
-        )
-        dirty = subprocess.run(["git", "status", "--porcelain", "service"], capture_output=True, text=True)
-        return head.stdout.strip() + (" (service/ with uncommitted changes)" if dirty.stdout.strip() else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog=f"python -m {MODULE}", description=__doc__.splitlines()[0])
     parser.add_argument("--trials", type=int, default=1000, help="complete trials of the measured study")
     parser.add_argument("--steps", type=int, default=50, help="steps of every told episode")
     parser.add_argument("--write", metavar="FILE", help="write the table to this Markdown file")
     args = parser.parse_args(argv)
+    from mboa.bench.soak import git_commit
+
     rows = []
     for kind, make_spec in (
         ("BOA (se kernel, no model)", boa_spec),

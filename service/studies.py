@@ -504,10 +504,8 @@ class Studies:
     @staticmethod
     def _request_index(records: list[TrialRecord]) -> RequestIndex:
         """The trial of every request id a study's asks carried."""
-        pairs = ((json.loads(t.info_json).get("request_id"), t.id) for t in records)
-        return RequestIndex(
-            (request_id, trial_id) for request_id, trial_id in pairs if request_id is not None
-        )
+        request_ids = [(json.loads(t.info_json).get("request_id"), t.id) for t in records]
+        return RequestIndex(pair for pair in request_ids if pair[0] is not None)
 
     def _reader(self, name: str) -> Callable[[], RequestIndex]:
         return lambda: self._request_index(self.store.trials(name))
