@@ -61,6 +61,7 @@ METHODS = ("boa", "boa-constant", "boa-se_ard", "optuna", "skopt")
 LATENCY_METHODS = ("boa", "optuna", "optuna-warm", "skopt")
 TASK_METHODS = ("mboa", "mboa-constant", "boa", "boa-constant", "optuna", "skopt")
 CONSTANT = "-constant"  # the suffix of a method run with gp.mean "constant"
+ARD = "-se_ard"  # the suffix (before CONSTANT) of a method run with gp.kernel "se_ard"
 REGRET_AT = (10, 20, 30, 40, 50, 60)
 
 
@@ -296,13 +297,24 @@ class SkoptMethod:
         self.optimizer.tell([[float(v) for v in xi] for xi in X], [float(v) for v in y], fit=False)
 
 
+def gp_variant(name: str) -> tuple[str, dict]:
+    """``boa``, ``mboa`` and their variants ``<algorithm>[-se_ard][-constant]``: the algorithm and the gp
+    section's overrides (``gp.kernel: se_ard``, ``gp.mean: constant``); ValueError for any other name."""
+    algorithm, overrides = name, {}
+    if algorithm.endswith(CONSTANT):
+        algorithm, overrides["mean"] = algorithm.removesuffix(CONSTANT), "constant"
+    if algorithm.endswith(ARD):
+        algorithm, overrides["kernel"] = algorithm.removesuffix(ARD), "se_ard"
+    if algorithm not in ("boa", "mboa"):
+        raise ValueError(f"unknown method {name!r}")
+    return algorithm, overrides
+
+
 def make_method(name: str, lower, upper, seed: int, kernel: str = "se"):
-    if name == "boa":
-        return BoaMethod(lower, upper, seed, kernel)
-    if name == "boa-se_ard":
-        return BoaMethod(lower, upper, seed, "se_ard")
-    if name == "boa" + CONSTANT:
-        return BoaMethod(lower, upper, seed, spec=boa_spec(len(lower), seed, kernel, mean="constant"))
+    if name.startswith("boa"):
+        _, gp = gp_variant(name)
+        spec = boa_spec(len(lower), seed, gp.get("kernel", kernel), mean=gp.get("mean", "zero"))
+        return BoaMethod(lower, upper, seed, spec=spec)
     if name.startswith("optuna"):
         return OptunaMethod(lower, upper, seed)
     if name == "skopt":
@@ -552,12 +564,11 @@ def run_task_peer(task_name: str, episodes: int, seed: int, method_name: str) ->
 
 def _task_job(job: tuple) -> list[float]:
     task, method, seed, episodes = job
-    algorithm = method.removesuffix(CONSTANT)
-    if algorithm in ("mboa", "boa"):
+    if method.startswith(("mboa", "boa")):
         from mboa.bench.demo import run_in_process
 
-        overrides = {"gp": {"mean": "constant"}} if method.endswith(CONSTANT) else None
-        return run_in_process(task, episodes, seed, algorithm, overrides=overrides).returns
+        algorithm, gp = gp_variant(method)
+        return run_in_process(task, episodes, seed, algorithm, overrides={"gp": gp} if gp else None).returns
     return run_task_peer(task, episodes, seed, method)
 
 
@@ -729,7 +740,12 @@ def main(argv: list[str] | None = None) -> int:
         "--part", default="all", help="latency, regret, tasks, several of them separated by commas, or all"
     )
     parser.add_argument("--functions", default=",".join(PROBLEMS), help="test functions (latency, regret)")
-    parser.add_argument("--methods", default=None, help="subset of the methods of each part")
+    parser.add_argument(
+        "--methods",
+        default=None,
+        help="the methods of each part (default: its own list): optuna, optuna-warm, skopt, and boa or mboa with "
+        "the suffixes -se_ard (gp.kernel se_ard) and -constant (gp.mean constant), in that order",
+    )
     parser.add_argument("--sizes", default=",".join(map(str, SIZES)), help="latency: told points n")
     parser.add_argument(
         "--reps", type=int, default=7, help="latency repetitions at n <= 100 (half at 200, a third at 400)"
@@ -763,6 +779,12 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         parser.error(f"--part: unknown part(s) {', '.join(unknown)}; expected latency, regret, tasks or all")
     chosen = None if args.methods is None else args.methods.split(",")
+    for name in chosen or ():
+        if not name.startswith(("optuna", "skopt")):
+            try:
+                gp_variant(name)
+            except ValueError as error:
+                parser.error(f"--methods: {error}")
     csv_dir = Path(args.csv_dir) if args.csv_dir else Path(args.write).with_suffix("") if args.write else None
     load_before, started = load(), time.monotonic()
     from threadpoolctl import threadpool_info
@@ -791,7 +813,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         print(sections[-1], flush=True)
     if "regret" in parts:
-        methods = [m for m in METHODS if chosen is None or m in chosen]
+        methods = list(METHODS) if chosen is None else chosen
         seeds = list(range(args.seeds))
         trials = dict(kv.split("=") for kv in args.trials.split(",")) if args.trials else {}
         trials = {k: int(v) for k, v in trials.items()}
@@ -817,7 +839,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         print(sections[-1], flush=True)
     if "tasks" in parts:
-        methods = [m for m in TASK_METHODS if chosen is None or m in chosen]
+        methods = list(TASK_METHODS) if chosen is None else chosen
         seeds = list(range(args.task_seeds))
         episodes = {k: int(v) for k, v in (kv.split("=") for kv in args.episodes.split(","))}
         task_names = list(episodes)

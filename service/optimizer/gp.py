@@ -73,6 +73,14 @@ NOISE_VARIANCE_BOUNDS: tuple[float, float] = (1e-6, 10.0)
 JITTER_START: float = 1e-10
 JITTER_MAX: float = 1e-3
 
+#: L-BFGS-B's relative tolerance on eq. 15 between iterations: a fit stops when a step improves the
+#: likelihood by less than ``LIKELIHOOD_FTOL * max(1, |eq. 15|)``. At 1e-12 (before) a fit at 400 trials could
+#: spend three quarters of its evaluations on steps of ~1e-8 nats, the rounding noise of eq. 15 there (a
+#: Branin fit: 99 evaluations, within 1e-6 nats of its optimum after 24; 26 at 1e-10). On the 90 fits of
+#: docs/results/gp_fit_tolerance.md (25-400 trials) it saved 7-29 % of the evaluations, and eq. 15 at the
+#: fitted hyperparameters moved by at most 6.9e-8 nats.
+LIKELIHOOD_FTOL: float = 1e-10
+
 _LOG_2PI = float(np.log(2.0 * np.pi))
 
 
@@ -656,7 +664,7 @@ def best_of_starts(
                 jac=True,
                 method="L-BFGS-B",
                 bounds=bounds,
-                options={"maxiter": 500, "ftol": 1e-12, "gtol": 1e-7},
+                options={"maxiter": 500, "ftol": LIKELIHOOD_FTOL, "gtol": 1e-7},
             )
         except LinAlgError:
             continue
