@@ -40,11 +40,13 @@ threadpool_limits(1)
 
 
 def pytest_sessionstart(session) -> None:
-    """Compile the rollout kernel into numba's cache once, before any test: otherwise the first servers
-    and compute processes to run an MBOA ask would each compile it at the same time (seconds each)."""
-    from mboa.service.optimizer.rollout_kernel import warm_up
+    """Compile the rollout kernel and DIRECT's steps into numba's cache once, before any test: otherwise the
+    first servers and compute processes to run an ask would each compile them at the same time (seconds
+    each)."""
+    from mboa.service.optimizer import direct_kernel, rollout_kernel
 
-    warm_up()
+    rollout_kernel.warm_up()
+    direct_kernel.warm_up()
 
 
 def run_studies(runs: Sequence[tuple]) -> list:

@@ -248,6 +248,66 @@ def test_all_non_finite_values_still_return_a_result():
 
 
 # ----------------------------------------------------------------------------------------------------------
+# The compiled kernel (direct_kernel.py) against the numpy form of the same steps
+# ----------------------------------------------------------------------------------------------------------
+
+
+def _random_objective(seed: int, d: int, ties: bool):
+    """A random smooth multimodal function of the unit box, with rounded values when ``ties`` (many equal
+    values, which the selection's tie rules decide), and a NaN / inf region on some seeds."""
+    rng = np.random.default_rng(seed)
+    centres, weights = rng.uniform(-1, 1, (4, d)), rng.uniform(0.5, 2.0, 4)
+    bad = seed % 3 == 0
+
+    def f(X: np.ndarray) -> np.ndarray:
+        sq = ((X[:, None, :] - centres[None]) ** 2).sum(axis=2)
+        value = -(weights * np.exp(-3.0 * sq)).sum(axis=1) + 0.05 * np.sin(7 * X).sum(axis=1)
+        if ties:
+            value = np.round(value, 1)
+        if bad:
+            value[X[:, 0] > 0.8] = np.nan
+            value[X[:, -1] < -0.9] = np.inf
+        return value
+
+    return f
+
+
+def _same_search(a: DirectResult, b: DirectResult) -> None:
+    np.testing.assert_array_equal(a.points, b.points, err_msg="the compiled search sampled other points")
+    np.testing.assert_array_equal(a.values, b.values)
+    np.testing.assert_array_equal(a.partition[0], b.partition[0])
+    np.testing.assert_array_equal(a.partition[1], b.partition[1], err_msg="other rectangles")
+    assert (a.n_iterations, a.n_evaluations) == (b.n_iterations, b.n_evaluations)
+
+
+@VARIANTS
+@pytest.mark.parametrize("seed", range(12))
+def test_the_compiled_steps_make_the_numpy_search_bit_for_bit(seed, locally_biased):
+    """Random objectives in 1-8 dimensions, with ties, NaN and inf, budgets that end mid-iteration, a
+    max_iterations cut and a warm start from the partition of another objective's search."""
+    rng = np.random.default_rng(seed)
+    d = int(rng.integers(1, 9))
+    f = _random_objective(seed, d, ties=seed % 2 == 1)
+    bounds = np.column_stack([-np.ones(d), rng.uniform(0.5, 2.0, d)])
+    budget = int(rng.integers(2 * d + 2, 700))
+    runs = {c: direct_minimize(f, bounds, budget, locally_biased=locally_biased, compiled=c) for c in (0, 1)}
+    _same_search(runs[0], runs[1])
+    cut = {
+        c: direct_minimize(f, bounds, 10_000, max_iterations=9, locally_biased=locally_biased, compiled=c)
+        for c in (0, 1)
+    }
+    _same_search(cut[0], cut[1])
+    g = _random_objective(seed + 100, d, ties=False)
+    warm = {
+        c: direct_minimize(
+            g, bounds, budget + 150, locally_biased=locally_biased, start=runs[1].partition, compiled=c
+        )
+        for c in (0, 1)
+    }
+    _same_search(warm[0], warm[1])
+
+
+# ----------------------------------------------------------------------------------------------------------
 # Input validation
 # ----------------------------------------------------------------------------------------------------------
 

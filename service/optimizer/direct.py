@@ -160,6 +160,7 @@ def _potentially_optimal(
     eps: float,
     d: int,
     locally_biased: bool,
+    group_size: np.ndarray,
 ) -> np.ndarray:
     """Indices of the potentially-optimal rectangles among `candidates`.
 
@@ -177,6 +178,8 @@ def _potentially_optimal(
         Dimension.
     locally_biased : bool
         DIRECT-L (one rectangle per group) or original DIRECT (all ties of the group minimum).
+    group_size : numpy.ndarray
+        The size measure of every group key (:func:`_group_sizes`).
 
     Returns
     -------
@@ -191,7 +194,7 @@ def _potentially_optimal(
     first[0] = True
     np.not_equal(k_s[1:], k_s[:-1], out=first[1:])
     g_val = v_s[first]
-    g_size = _group_sizes(k_s[first], d, locally_biased)
+    g_size = group_size[k_s[first]]
 
     # Row j, column i: how group i compares with group j.
     dsize = g_size[None, :] - g_size[:, None]
@@ -234,6 +237,65 @@ def _fit_budget(costs: np.ndarray, remaining: int) -> np.ndarray:
     return take
 
 
+def _select_numpy(
+    keys, values, min_level, levels, n, max_level, group_size, f_min, eps, locally_biased, remaining
+) -> np.ndarray:
+    """The numpy form of :func:`direct_kernel.select` (the reference it is tested against)."""
+    divisible = np.flatnonzero(min_level[:n] < max_level)
+    if divisible.size == 0:
+        return divisible
+    d = levels.shape[1]
+    chosen = _potentially_optimal(keys, values, divisible, f_min, eps, d, locally_biased, group_size)
+    costs = 2 * np.count_nonzero(levels[chosen] == min_level[chosen][:, None], axis=1)
+    return chosen[_fit_budget(costs, remaining)]
+
+
+def _new_points_numpy(selected, centres, levels, min_level, delta):
+    """The numpy form of :func:`direct_kernel.new_points`."""
+    lev = levels[selected]  # (k, d)
+    m = min_level[selected]
+    rows, dims = np.nonzero(lev == m[:, None])  # one pair per candidate dimension, grouped by rectangle
+    p = rows.size
+    step = delta[m[rows]]
+    new = np.repeat(centres[selected[rows]], 2, axis=0)  # (2p, d): c + delta e_i, c - delta e_i, ...
+    ar = np.arange(p)
+    new[2 * ar, dims] += step
+    new[2 * ar + 1, dims] -= step
+    return new, rows, dims
+
+
+def _trisect_numpy(selected, rows, dims, values, levels, min_level, keys, first_new, locally_biased):
+    """The numpy form of :func:`direct_kernel.trisect`."""
+    d = levels.shape[1]
+    lev = levels[selected]
+    m = min_level[selected]
+    longest = lev == m[:, None]
+    p = rows.size
+    w = np.minimum(values[0::2], values[1::2])  # (p,)
+    w_all = np.full(lev.shape, np.inf)  # +inf on the sides that are not split
+    w_all[rows, dims] = w
+    order = np.argsort(w_all, axis=1, kind="stable")  # ties: lowest dimension first
+    rank = np.empty_like(order)
+    np.put_along_axis(rank, order, np.arange(d)[None, :], axis=1)
+    # Child along the dimension of rank q: +1 on every longest dimension of rank <= q.
+    inc = longest[rows] & (rank[rows] <= rank[rows, dims][:, None])
+    child_levels = np.repeat(lev[rows] + inc, 2, axis=0)
+    ch = slice(first_new, first_new + 2 * p)
+    levels[ch] = child_levels
+    min_level[ch], keys[ch] = _group_keys(child_levels, locally_biased)
+    parent_levels = lev + longest
+    levels[selected] = parent_levels
+    min_level[selected], keys[selected] = _group_keys(parent_levels, locally_biased)
+
+
+def _group_keys(lev: np.ndarray, locally_biased: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The level of the longest side and the size group of rectangles with side levels ``lev``."""
+    mlev = lev.min(axis=1)
+    if locally_biased:
+        return mlev, mlev
+    return mlev, mlev * lev.shape[1] + np.count_nonzero(lev > mlev[:, None], axis=1)
+
+
 def direct_minimize(
     objective_batch: Callable[[np.ndarray], np.ndarray],
     bounds,
@@ -243,6 +305,7 @@ def direct_minimize(
     eps: float = 1e-4,
     max_iterations: int | None = None,
     start: tuple[np.ndarray, np.ndarray] | None = None,
+    compiled: bool = True,
 ) -> DirectResult:
     """Minimize a batch objective over a box with DIRECT / DIRECT-L, one objective call per iteration.
 
@@ -275,6 +338,10 @@ def direct_minimize(
         its k rectangles are taken as they are, their centres evaluated with one objective call (the first
         iteration, counted in the budget), and the search goes on dividing from there. None (default):
         start from the whole box.
+    compiled : bool, optional
+        True (default): each iteration's selection and division run in the compiled kernel
+        (``direct_kernel.py``); False: as numpy operations, the reference the kernel is tested against.
+        Both give the same search, bit for bit.
 
     Returns
     -------
@@ -313,10 +380,20 @@ def direct_minimize(
     n = 0
     n_iter = 0
 
-    def group_key(lev: np.ndarray, mlev: np.ndarray) -> np.ndarray:
-        if locally_biased:
-            return mlev
-        return mlev * d + np.count_nonzero(lev > mlev[:, None], axis=1)
+    if compiled:
+        from mboa.service.optimizer import direct_kernel  # numba is imported on first use only
+
+        select_step, new_points, trisect = (
+            direct_kernel.select,
+            direct_kernel.new_points,
+            direct_kernel.trisect,
+        )
+    else:
+        select_step, new_points, trisect = _select_numpy, _new_points_numpy, _trisect_numpy
+    # Tables computed once by numpy, so that both forms use the same numbers: the size measure of every
+    # size group and the offset delta = 3^-(level + 1) of the new points of a side at each level.
+    group_size = _group_sizes(np.arange((_MAX_LEVEL + 1) * d + d), d, locally_biased)
+    delta = 3.0 ** (-(np.arange(_MAX_LEVEL + 1) + 1).astype(float))
 
     def evaluate(unit_points: np.ndarray) -> np.ndarray:
         """Evaluate new points (unit cube), store them, return their finite search values."""
@@ -344,13 +421,10 @@ def direct_minimize(
         """The rectangles divided by the next iteration (none: the search stops)."""
         if n_iter >= max_iter:
             return np.zeros(0, dtype=np.int64)
-        divisible = np.flatnonzero(min_level[:n] < _MAX_LEVEL)
-        if divisible.size == 0:
-            return divisible
         f_min = float(clean[:n].min())
-        chosen = _potentially_optimal(keys, clean, divisible, f_min, eps, d, locally_biased)
-        costs = 2 * np.count_nonzero(levels[chosen] == min_level[chosen][:, None], axis=1)
-        return chosen[_fit_budget(costs, budget - n)]
+        return select_step(
+            keys, clean, min_level, levels, n, _MAX_LEVEL, group_size, f_min, eps, locally_biased, budget - n
+        )
 
     prepend = False
     if start is not None:
@@ -360,8 +434,7 @@ def direct_minimize(
         if start_centres.shape != (n_start, d) or start_levels.shape != (n_start, d) or n_start > budget:
             raise ValueError(f"start must be (centres, levels) of shape (k, {d}) with k <= max_evaluations")
         levels[:n_start] = start_levels
-        min_level[:n_start] = start_levels.min(axis=1)
-        keys[:n_start] = group_key(levels[:n_start], min_level[:n_start])
+        min_level[:n_start], keys[:n_start] = _group_keys(levels[:n_start], locally_biased)
         evaluate(np.array(start_centres, dtype=float))
         selected = select()
     else:
@@ -375,44 +448,14 @@ def direct_minimize(
             selected = selected[:0]
 
     while selected.size:
-        # ----- division of the selected rectangles, vectorized over rectangles and candidates -----
-        lev = levels[selected]  # (k, d)
-        m = min_level[selected]
-        longest = lev == m[:, None]
-        rows, dims = np.nonzero(longest)  # one pair per candidate dimension, grouped by rectangle
-        p = rows.size
-        delta = 3.0 ** (-(m[rows] + 1).astype(float))
-        new = np.repeat(centres[selected[rows]], 2, axis=0)  # (2p, d): c + delta e_i, c - delta e_i, ...
-        ar = np.arange(p)
-        new[2 * ar, dims] += delta
-        new[2 * ar + 1, dims] -= delta
+        # The new points of the selected rectangles, one batch, then their trisection by its values.
+        new, rows, dims = new_points(selected, centres, levels, min_level, delta)
         first_new = n + (1 if prepend else 0)
         f_new = evaluate(np.vstack([centres[:1], new]) if prepend else new)
         if prepend:
             f_new = f_new[1:]
             prepend = False
-        w = np.minimum(f_new[0::2], f_new[1::2])  # (p,)
-
-        w_all = np.full(lev.shape, np.inf)  # +inf on the sides that are not split
-        w_all[rows, dims] = w
-        order = np.argsort(w_all, axis=1, kind="stable")  # ties: lowest dimension first
-        rank = np.empty_like(order)
-        np.put_along_axis(rank, order, np.arange(d)[None, :], axis=1)
-        # Child along the dimension of rank q: +1 on every longest dimension of rank <= q.
-        inc = longest[rows] & (rank[rows] <= rank[rows, dims][:, None])
-        child_levels = np.repeat(lev[rows] + inc, 2, axis=0)
-        child_min = child_levels.min(axis=1)
-        ch = slice(first_new, first_new + 2 * p)
-        levels[ch] = child_levels
-        min_level[ch] = child_min
-        keys[ch] = group_key(child_levels, child_min)
-        parent_levels = lev + longest
-        parent_min = parent_levels.min(axis=1)
-        levels[selected] = parent_levels
-        min_level[selected] = parent_min
-        keys[selected] = group_key(parent_levels, parent_min)
-
-        # ----- selection for the next iteration -----
+        trisect(selected, rows, dims, f_new, levels, min_level, keys, first_new, locally_biased)
         selected = select()
 
     best = int(np.argmin(clean[:n]))
