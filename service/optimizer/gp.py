@@ -80,6 +80,10 @@ JITTER_MAX: float = 1e-3
 #: docs/results/gp_fit_tolerance.md (25-400 trials) it saved 7-29 % of the evaluations, and eq. 15 at the
 #: fitted hyperparameters moved by at most 6.9e-8 nats.
 LIKELIHOOD_FTOL: float = 1e-10
+#: Fits of fewer trials run compiled (gp_fit_kernel.py), at and above it by scipy's L-BFGS-B: at 100 trials
+#: one evaluation costs about the same either way (LAPACK's factorizations are then faster than the compiled
+#: loops), and the default fit from there on has one start.
+COMPILED_FIT_MAX_N: int = 64
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
 
@@ -628,7 +632,10 @@ def fit_gp(
     starts += list(gen.uniform(bounds[:, 0], bounds[:, 1], size=(restarts - 1, bounds.shape[0])))
 
     terms = _PairTerms(X, kernel)
-    best_theta = best_of_starts(_negative_lml_and_grad, (terms, y, m, constant_mean), starts, bounds)
+    if n < COMPILED_FIT_MAX_N:  # every start in one compiled call (gp_fit_kernel.py)
+        best_theta = _compiled_best_of_starts(X, kernel, y, m, constant_mean, starts, bounds)
+    else:
+        best_theta = best_of_starts(_negative_lml_and_grad, (terms, y, m, constant_mean), starts, bounds)
     value, _, beta, clipped, c = _objective(best_theta, terms, y, m, constant_mean)
     return GPFit(
         hyperparameters=_theta_to_hp(best_theta),
@@ -637,6 +644,40 @@ def fit_gp(
         log_marginal_likelihood=-value,
         constant=float(c),
     )
+
+
+def _compiled_best_of_starts(
+    X: np.ndarray,
+    kernel: str,
+    y: np.ndarray,
+    m: np.ndarray | None,
+    constant_mean: bool,
+    starts: list[np.ndarray],
+    bounds: np.ndarray,
+) -> np.ndarray:
+    """:func:`best_of_starts` for the ``se`` and ``se_ard`` kernels in one call of the compiled fit
+    (``gp_fit_kernel.minimize_from_starts``), clipped into ``bounds``."""
+    from mboa.service.optimizer import gp_fit_kernel  # numba is imported on first use only
+
+    D2 = _pairwise_sq_diffs(X, kernel)  # (n, n, p)
+    D2 = np.ascontiguousarray(np.moveaxis(D2, 2, 0))  # (p, n, n): one matrix per length scale
+    prior = np.zeros(len(y)) if m is None else m
+    theta, value, _ = gp_fit_kernel.minimize_from_starts(
+        np.array(starts, dtype=float),
+        np.ascontiguousarray(bounds[:, 0]),
+        np.ascontiguousarray(bounds[:, 1]),
+        D2,
+        y,
+        prior,
+        m is not None,
+        constant_mean,
+        LIKELIHOOD_FTOL,
+        1e-7,
+        500,
+    )
+    if not np.isfinite(value):
+        raise LinAlgError("marginal-likelihood optimization failed from every starting point")
+    return np.clip(theta, bounds[:, 0], bounds[:, 1])
 
 
 def best_of_starts(

@@ -1,0 +1,361 @@
+"""The marginal-likelihood fit of ``gp.fit_gp`` as one compiled call (numba), for the sizes where its cost was
+Python's and not arithmetic's.
+
+Below ``gp.COMPILED_FIT_MAX_N`` trials a fit of eq. 15 is a few hundred evaluations of matrices of at most
+a hundred rows, and each evaluation (about 40 us at 25 trials) plus scipy's L-BFGS-B around it (about 50 us)
+was fixed cost: 5 restarts made 14 ms, half of a BOA ask. Here the whole fit, every start, is one loop:
+
+* :func:`negative_lml_and_grad`: eq. 15 and its gradient in the log hyperparameters exactly as
+  ``gp._objective`` computes them (the profiled constant and beta of ``gp.profiled_mean``, the same jitter
+  rule when ``K + noise I`` is numerically not positive definite), from a Cholesky factor and the inverse
+  formed from it, written as loops over the upper triangle;
+* :func:`minimize_from_starts`: a projected quasi-Newton method (BFGS on the variables off their bounds,
+  a projected line search for the weak Wolfe conditions, stopped by the same relative tolerance
+  on eq. 15 as L-BFGS-B's ``ftol``) from each start, and the best optimum.
+
+``gp.fit_gp`` uses it for the ``se`` and ``se_ard`` kernels below that size; at and above it the numpy form
+(LAPACK's ``dpotrf`` and ``dpotri``, scipy's L-BFGS-B) is faster per evaluation and the default fit has one
+start. tests/test_gp.py checks the objective against the numpy form (to 1e-9) and the fits against L-BFGS-B
+from the same starts. Pure computation on arrays; compiled on first use and cached on disk.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+__all__ = ["negative_lml_and_grad", "minimize_from_starts"]
+
+_LOG_2PI = math.log(2.0 * math.pi)
+_JITTER_START, _JITTER_MAX = 1e-10, 1e-3  # gp.JITTER_START, gp.JITTER_MAX
+_ARMIJO, _WOLFE = 1e-4, 0.9  # the sufficient decrease and curvature constants of the line search
+_LINE_SEARCH_STEPS = 30
+#: Sums may be reordered (and multiply-adds fused), so that the inner products vectorize; NaN and inf keep
+#: their meaning (no ``nnan`` or ``ninf``), which the positive-definiteness and finiteness tests rely on.
+_REORDER = {"reassoc", "contract"}
+
+
+@numba.njit(cache=True, nogil=True, fastmath=_REORDER)
+def _cholesky(A, L):  # pragma: no cover - compiled
+    """Lower Cholesky factor of the symmetric A into L; False when a pivot is not positive."""
+    n = A.shape[0]
+    for j in range(n):
+        s = A[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not s > 0.0:
+            return False
+        d = math.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, n):
+            t = A[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / d
+        for i in range(j):
+            L[i, j] = 0.0
+    return True
+
+
+@numba.njit(cache=True, nogil=True, fastmath=_REORDER)
+def _solve(L, b, out):  # pragma: no cover - compiled
+    """out = (L L^T)^-1 b by forward and back substitution."""
+    n = L.shape[0]
+    for i in range(n):
+        t = b[i]
+        for k in range(i):
+            t -= L[i, k] * out[k]
+        out[i] = t / L[i, i]
+    for i in range(n - 1, -1, -1):
+        t = out[i]
+        for k in range(i + 1, n):
+            t -= L[k, i] * out[k]
+        out[i] = t / L[i, i]
+
+
+@numba.njit(cache=True, nogil=True)
+def _profiled_mean(L, y, m, has_m, constant):  # pragma: no cover - compiled
+    """(c, beta, clipped) of ``gp.profiled_mean`` (eq. 16, and the GLS constant with ``constant``)."""
+    n = y.shape[0]
+    work = np.empty(n)
+    if not constant:
+        if not has_m:
+            return 0.0, 0.0, False
+        scale = 0.0
+        for i in range(n):
+            scale = max(scale, abs(m[i]))
+        if not (math.isfinite(scale) and scale != 0.0):
+            return 0.0, 0.0, True
+        m_s = m / scale
+        _solve(L, m_s, work)
+        denom = 0.0
+        for i in range(n):
+            denom += m_s[i] * work[i]
+        if not (math.isfinite(denom) and denom > 0.0):
+            return 0.0, 0.0, True
+        num = 0.0
+        for i in range(n):
+            num += y[i] * work[i]
+        raw = num / denom / scale
+        if not math.isfinite(raw):
+            return 0.0, (1.0 if raw > 0 else 0.0), True
+        beta = min(max(raw, 0.0), 1.0)
+        return 0.0, beta, beta != raw
+    _solve(L, np.ones(n), work)
+    s11, s1y = 0.0, 0.0
+    for i in range(n):
+        s11 += work[i]
+        s1y += y[i] * work[i]
+    if not has_m:
+        return s1y / s11, 0.0, False
+    scale = 0.0
+    for i in range(n):
+        scale = max(scale, abs(m[i]))
+    if not (math.isfinite(scale) and scale != 0.0):
+        return s1y / s11, 0.0, True
+    m_s = m / scale
+    _solve(L, m_s, work)
+    s1m, smm, smy = 0.0, 0.0, 0.0
+    for i in range(n):
+        s1m += work[i]
+        smm += m_s[i] * work[i]
+        smy += y[i] * work[i]
+    determinant = s11 * smm - s1m**2
+    if not (math.isfinite(determinant) and determinant > 1e-12 * s11 * smm):
+        return s1y / s11, 0.0, True
+    raw = (s11 * smy - s1m * s1y) / determinant / scale
+    beta = min(max(raw, 0.0), 1.0) if math.isfinite(raw) else (1.0 if raw > 0 else 0.0)
+    c = (s1y - beta * scale * s1m) / s11
+    return c, beta, beta != raw
+
+
+@numba.njit(cache=True, nogil=True, fastmath=_REORDER)
+def negative_lml_and_grad(theta, D2, y, m, has_m, constant, grad):  # pragma: no cover - compiled
+    """Minus eq. 15 at ``theta = [log sf2, log l_1..l_p, log noise]`` with (c, beta) profiled, its gradient
+    into ``grad``; ``D2[k]`` holds the squared differences along length scale k (``se``: p = 1, summed over
+    the dimensions). Returns (value, ok): ok is False when K + noise I was not positive definite even with
+    the largest jitter (``gp._cholesky_with_jitter``)."""
+    p = D2.shape[0]
+    n = y.shape[0]
+    sf2 = math.exp(theta[0])
+    sn2 = math.exp(theta[p + 1])
+    inv_l2 = np.empty(p)
+    for k in range(p):
+        inv_l2[k] = math.exp(-2.0 * theta[k + 1])
+    Kf = np.empty((n, n))
+    Ky = np.empty((n, n))
+    for i in range(n):
+        for j in range(i, n):
+            e = 0.0
+            for k in range(p):
+                e += D2[k, i, j] * inv_l2[k]
+            v = sf2 * math.exp(-0.5 * e)  # eq. 17 times sf2
+            Kf[i, j] = v
+            Kf[j, i] = v
+            Ky[i, j] = v
+            Ky[j, i] = v
+        Ky[i, i] += sn2  # K + noise I
+    L = np.empty((n, n))
+    if not _cholesky(Ky, L):
+        scale = 0.0
+        for i in range(n):
+            scale += Ky[i, i]
+        scale = scale / n if n else 1.0
+        if not (math.isfinite(scale) and scale > 0):
+            scale = 1.0
+        jitter = _JITTER_START * scale
+        factored = False
+        while jitter <= _JITTER_MAX * scale:
+            for i in range(n):
+                Ky[i, i] += jitter
+            factored = _cholesky(Ky, L)
+            for i in range(n):
+                Ky[i, i] -= jitter
+            if factored:
+                break
+            jitter *= 10.0
+        if not factored:
+            return np.inf, False
+    c, beta, _ = _profiled_mean(L, y, m, has_m, constant)  # eq. 16, clipped
+    r = np.empty(n)
+    for i in range(n):
+        r[i] = y[i] - c - beta * m[i] if has_m else y[i] - c
+    alpha = np.empty(n)
+    _solve(L, r, alpha)  # Ky^-1 (y - c - beta m)
+    quad, log_det = 0.0, 0.0
+    for i in range(n):
+        quad += r[i] * alpha[i]
+        log_det += math.log(L[i, i])
+    lml = -0.5 * quad - log_det - 0.5 * n * _LOG_2PI  # eq. 15
+    # Ky^-1 = L^-T L^-1 = U U^T with U = (L^-1)^T upper triangular, its rows by forward substitution.
+    U = np.zeros((n, n))
+    for j in range(n):
+        U[j, j] = 1.0 / L[j, j]
+        for i in range(j + 1, n):
+            t = 0.0
+            for k in range(j, i):
+                t -= L[i, k] * U[j, k]
+            U[j, i] = t / L[i, i]
+    # d lml / d theta = 1/2 sum(W * dKy/dtheta), W = alpha alpha^T - Ky^-1 (gp._objective; envelope theorem).
+    sum_wk, trace_w = 0.0, 0.0
+    sum_wkd = np.zeros(p)
+    for i in range(n):
+        for j in range(i, n):
+            kinv = 0.0
+            for k in range(j, n):
+                kinv += U[i, k] * U[j, k]
+            w = alpha[i] * alpha[j] - kinv
+            weight = 1.0 if i == j else 2.0
+            wk = weight * w * Kf[i, j]
+            sum_wk += wk
+            for q in range(p):
+                sum_wkd[q] += wk * D2[q, i, j]
+            if i == j:
+                trace_w += w
+    grad[0] = -0.5 * sum_wk  # dKy/dlog sf2 = Kf
+    for q in range(p):
+        grad[q + 1] = -0.5 * sum_wkd[q] * inv_l2[q]  # dKy/dlog l_q = Kf * D2_q / l_q^2
+    grad[p + 1] = -0.5 * sn2 * trace_w  # dKy/dlog sn2 = sn2 I
+    return -lml, True
+
+
+@numba.njit(cache=True, nogil=True)
+def _minimize(
+    x0, lo, hi, D2, y, m, has_m, constant, ftol, gtol, max_iterations
+):  # pragma: no cover - compiled
+    """A projected quasi-Newton minimization of :func:`negative_lml_and_grad` inside [lo, hi] from x0:
+    (x, value, ok, evaluations). ok is False when the objective failed at the start."""
+    P = x0.shape[0]
+    x = np.minimum(np.maximum(x0, lo), hi)
+    g = np.empty(P)
+    f, ok = negative_lml_and_grad(x, D2, y, m, has_m, constant, g)
+    evaluations = 1
+    if not ok or not math.isfinite(f):
+        return x, np.inf, False, evaluations
+    H = np.eye(P)
+    fresh = True  # H is the identity: no curvature measured yet
+    x_new = np.empty(P)
+    g_new = np.empty(P)
+    x_trial = np.empty(P)
+    g_trial = np.empty(P)
+    d = np.empty(P)
+    for _ in range(max_iterations):
+        # Free variables: not on a bound that the gradient pushes against (the projected gradient).
+        free = np.empty(P, dtype=np.bool_)
+        largest = 0.0
+        for i in range(P):
+            free[i] = not ((x[i] <= lo[i] and g[i] > 0.0) or (x[i] >= hi[i] and g[i] < 0.0))
+            if free[i]:
+                largest = max(largest, abs(g[i]))
+        if largest <= gtol:
+            break
+        accepted = False
+        for _attempt in range(2):
+            slope = 0.0
+            for i in range(P):
+                d[i] = 0.0
+                if free[i]:
+                    for j in range(P):
+                        if free[j]:
+                            d[i] -= H[i, j] * g[j]
+                    slope += d[i] * g[i]
+            if not slope < 0.0:  # not a descent direction: steepest descent
+                H = np.eye(P)
+                fresh = True
+                slope = 0.0
+                for i in range(P):
+                    d[i] = -g[i] if free[i] else 0.0
+                    slope += d[i] * g[i]
+            step = 1.0
+            if fresh:  # no curvature yet: a first step of unit length (as L-BFGS-B takes)
+                norm = 0.0
+                for i in range(P):
+                    norm += d[i] * d[i]
+                step = min(1.0, 1.0 / math.sqrt(norm))
+            # Weak Wolfe line search on the projected path (bisection between a step too long, where the
+            # Armijo condition fails, and one too short, where the slope is still steep; doubling while
+            # none is too long). The best point that meets the Armijo condition is kept.
+            short, long_ = 0.0, np.inf
+            best_f = np.inf
+            x_trial[:] = x
+            for _ in range(_LINE_SEARCH_STEPS):
+                decrease, curvature = 0.0, 0.0
+                moved = False
+                for i in range(P):
+                    value = min(max(x[i] + step * d[i], lo[i]), hi[i])
+                    moved = moved or value != x_trial[i]
+                    x_trial[i] = value
+                    decrease += g[i] * (x_trial[i] - x[i])
+                if not moved:  # the projection holds the point where the last step put it
+                    break
+                f_trial, ok = negative_lml_and_grad(x_trial, D2, y, m, has_m, constant, g_trial)
+                evaluations += 1
+                if not (ok and math.isfinite(f_trial) and f_trial <= f + _ARMIJO * decrease):
+                    long_ = step
+                else:
+                    if f_trial < best_f:
+                        best_f = f_trial
+                        x_new[:] = x_trial
+                        g_new[:] = g_trial
+                        accepted = True
+                    for i in range(P):
+                        curvature += g_trial[i] * (x_trial[i] - x[i])
+                    if curvature >= _WOLFE * decrease:  # the slope has flattened enough: done
+                        break
+                    short = step
+                step = 0.5 * (short + long_) if long_ < np.inf else 2.0 * step
+                if long_ < np.inf and long_ - short <= 1e-12 * long_:
+                    break
+            f_new = best_f
+            if accepted or fresh:
+                break
+            H = np.eye(P)  # the line search failed along the quasi-Newton direction: once more, steepest
+            fresh = True
+        if not accepted:
+            break
+        s = x_new - x
+        yk = g_new - g
+        sy = 0.0
+        yy = 0.0
+        for i in range(P):
+            sy += s[i] * yk[i]
+            yy += yk[i] * yk[i]
+        if sy > 1e-10 * math.sqrt(yy) * math.sqrt(np.sum(s * s)):
+            if fresh:  # the first curvature: H scaled to it (Nocedal and Wright, eq. 6.20)
+                H = np.eye(P) * (sy / yy)
+                fresh = False
+            # BFGS: H = (I - rho s y^T) H (I - rho y s^T) + rho s s^T
+            rho = 1.0 / sy
+            Hy = H @ yk
+            yHy = yk @ Hy
+            for i in range(P):
+                for j in range(P):
+                    H[i, j] += rho * ((1.0 + rho * yHy) * s[i] * s[j] - Hy[i] * s[j] - s[i] * Hy[j])
+        change = (f - f_new) / max(abs(f), abs(f_new), 1.0)
+        x[:] = x_new
+        g[:] = g_new
+        f = f_new
+        if change <= ftol:
+            break
+    return x, f, True, evaluations
+
+
+@numba.njit(cache=True, nogil=True)
+def minimize_from_starts(
+    starts, lo, hi, D2, y, m, has_m, constant, ftol, gtol, max_iterations
+):  # pragma: no cover - compiled
+    """:func:`_minimize` from each row of ``starts``: the best optimum (x, value) and the evaluations of all
+    starts; value is inf when every start failed."""
+    best_x = starts[0].copy()
+    best_f = np.inf
+    total = 0
+    for s in range(starts.shape[0]):
+        x, f, ok, evaluations = _minimize(
+            starts[s], lo, hi, D2, y, m, has_m, constant, ftol, gtol, max_iterations
+        )
+        total += evaluations
+        if ok and math.isfinite(f) and f < best_f:
+            best_x, best_f = x, f
+    return best_x, best_f, total
