@@ -40,13 +40,14 @@ threadpool_limits(1)
 
 
 def pytest_sessionstart(session) -> None:
-    """Compile the rollout kernel and DIRECT's steps into numba's cache once, before any test: otherwise the
-    first servers and compute processes to run an ask would each compile them at the same time (seconds
-    each)."""
-    from mboa.service.optimizer import direct_kernel, rollout_kernel
+    """Compile the rollout kernel, DIRECT's steps and the GP fit into numba's cache once, before any test:
+    otherwise the first servers and compute processes to run an ask would each compile them at the same time
+    (seconds each)."""
+    from mboa.service.optimizer import direct_kernel, gp_fit_kernel, rollout_kernel
 
     rollout_kernel.warm_up()
     direct_kernel.warm_up()
+    gp_fit_kernel.warm_up()
 
 
 def run_studies(runs: Sequence[tuple]) -> list:

@@ -359,3 +359,11 @@ def minimize_from_starts(
         if ok and math.isfinite(f) and f < best_f:
             best_x, best_f = x, f
     return best_x, best_f, total
+
+
+def warm_up() -> None:
+    """Compile the fit (or load it from numba's cache) now rather than in the first ask: the Dockerfile and
+    the test suite call it."""
+    from mboa.service.optimizer.gp import fit_gp
+
+    fit_gp(np.array([[0.0], [0.5], [1.0]]), np.array([0.0, 1.0, 0.0]), restarts=1)
