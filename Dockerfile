@@ -21,7 +21,7 @@ USER mboa
 WORKDIR /home/mboa
 # The compiled rollout kernel of the model rollouts, built once here instead of in the first MBOA ask.
 ENV NUMBA_CACHE_DIR=/home/mboa/.cache/numba
-RUN python -c "from mboa.service.optimizer import direct_kernel, gp_fit_kernel, rollout_kernel as r; r.warm_up(); direct_kernel.warm_up(); gp_fit_kernel.warm_up()"
+RUN python -c "from mboa.service.optimizer.compiled import warm_up; warm_up()"
 EXPOSE 8080
 ENTRYPOINT ["mboa"]
 # Serving 0.0.0.0 needs a token file (MBOA_TOKEN_FILE, or --token-file), or an explicit --insecure-no-auth.

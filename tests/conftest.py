@@ -40,14 +40,11 @@ threadpool_limits(1)
 
 
 def pytest_sessionstart(session) -> None:
-    """Compile the rollout kernel, DIRECT's steps and the GP fit into numba's cache once, before any test:
-    otherwise the first servers and compute processes to run an ask would each compile them at the same time
-    (seconds each)."""
-    from mboa.service.optimizer import direct_kernel, gp_fit_kernel, rollout_kernel
+    """Compile the optimizer's numba kernels into numba's cache once, before any test: otherwise the first
+    servers and compute processes to run an ask would each compile them at the same time (seconds each)."""
+    from mboa.service.optimizer.compiled import warm_up
 
-    rollout_kernel.warm_up()
-    direct_kernel.warm_up()
-    gp_fit_kernel.warm_up()
+    warm_up()
 
 
 def run_studies(runs: Sequence[tuple]) -> list:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from mboa.client.schema import AcquisitionSpec, StudySpec
-from mboa.service.optimizer import Optimizer
+from mboa.service.optimizer import Optimizer, acquisition_kernel
 from mboa.service.optimizer.acquisition import log_expected_improvement
 from mboa.service.optimizer.direct import direct_minimize
 from mboa.service.optimizer.gp import GPPosterior, Hyperparameters
@@ -301,9 +301,8 @@ def test_with_the_polish_off_the_proposal_is_directs_best_point_as_before():
     data = optimizer.data_version()
     best = float(data.y.max())
 
-    def minus_log_ei(points):
-        mean, var = data.posterior.predict(points)
-        return -log_expected_improvement(mean, var, best)
+    def minus_log_ei(points):  # as the optimizer evaluates it (the compiled form of predict and log EI)
+        return acquisition_kernel.minus_acquisition(data.posterior, points, None, best, True)
 
     base_budget, refine_budget = optimizer._budget_split()
     assert refine_budget > 0

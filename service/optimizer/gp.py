@@ -26,6 +26,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from scipy.linalg import LinAlgError, cho_solve, cholesky, lapack, solve_triangular
@@ -793,6 +794,16 @@ class GPPosterior:
         # Ky^-1 (y - c - beta m(X)), shared by every prediction (eq. 12)
         residual = self.y - self.constant - self.beta * self.prior_mean
         self.alpha = cho_solve(self.chol, residual, check_finite=False)
+
+    @cached_property
+    def kernel_inputs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What ``acquisition_kernel`` reads: the inputs divided by the length scales (as :func:`se_kernel`
+        divides them), the inverse length scale of each dimension and the lower factor of K + noise I, all
+        C-ordered."""
+        d = self.X.shape[1]
+        inverse = np.ascontiguousarray(np.broadcast_to(1.0 / self.hp.length_scales, (d,)))
+        scaled = np.ascontiguousarray(self.X / self.hp.length_scales)
+        return scaled, inverse, np.ascontiguousarray(self.chol[0])
 
     def predict(
         self, X_new: np.ndarray, prior_mean_new: np.ndarray | None = None

@@ -661,9 +661,10 @@ class Optimizer:
                 np.vstack([data.X, running]), np.concatenate([data.y, believed]), m_known
             )
         best = float(np.max(data.y))
-        acquisition = (
-            log_expected_improvement if self.spec.acquisition.kind == "log_ei" else expected_improvement
-        )
+        from mboa.service.optimizer import acquisition_kernel  # numba is imported on first use only
+
+        log_form = self.spec.acquisition.kind == "log_ei"
+        acquisition = log_expected_improvement if log_form else expected_improvement
         counts = {"hits": 0, "points": 0}
 
         def minus_acquisition(
@@ -676,6 +677,8 @@ class Optimizer:
                     m_points, n_hits = memo(points)
                     counts["hits"] += n_hits if counted else 0
                 counts["points"] += len(points) if counted else 0
+                if isinstance(on, GPPosterior):  # eq. 12-13 and 5-6 in one compiled call
+                    return acquisition_kernel.minus_acquisition(on, points, m_points, best, log_form)
                 mean, var = on.predict(points, m_points)
                 return -acquisition(mean, var, best)
 
