@@ -354,14 +354,44 @@ def _ask(study, endpoint: str, worker_id: str, lease_seconds: float) -> tuple[Tr
             f"answer an ask of worker {worker_id} on study {study.name}",
             deadline=time.monotonic() + lease_seconds,
         )
-        trial = patience.call(
-            lambda rid=request_id: study.ask(worker_id=worker_id, lease_seconds=lease_seconds, request_id=rid)
-        )
+        try:
+            trial = patience.call(
+                lambda rid=request_id: study.ask(
+                    worker_id=worker_id, lease_seconds=lease_seconds, request_id=rid
+                )
+            )
+        except BaseException:  # stopped (Ctrl-C, SIGTERM) while the ask was in flight
+            _give_back_asked(study, worker_id, lease_seconds, request_id)
+            raise
         if trial.state == "running":
             return trial, patience.waited > 0
         # The ask had created this trial before the server went away, and its lease ran out meanwhile: it
         # is failed (its theta will be asked again), and this worker needs a new one.
         log.warning("trial %s of the repeated ask is %s; asking for another", trial.id, trial.state)
+
+
+#: How long a stopping worker waits to give back the trial of an ask it was stopped in.
+GIVE_BACK_SECONDS = 5.0
+
+
+def _give_back_asked(study, worker_id: str, lease_seconds: float, request_id: str) -> None:
+    """Fail the trial that the ask of ``request_id`` created, if it did: the server may create it after the
+    worker stopped waiting. The ask is repeated with the same request id (a repeat returns the trial the
+    request made, waiting for it if it is still being computed) and its trial failed, so that its theta is
+    asked again now rather than when its lease runs out. At most GIVE_BACK_SECONDS, in a thread: a server
+    that is away or slow does not hold up the stop (the lease then returns the trial)."""
+
+    def give_back() -> None:
+        try:
+            trial = study.ask(worker_id=worker_id, lease_seconds=lease_seconds, request_id=request_id)
+            if trial.state == "running":
+                study.fail(trial, reason="the worker stopped while asking")
+        except Exception as error:
+            log.warning("could not give back the trial of an interrupted ask: %s", error)
+
+    thread = threading.Thread(target=give_back, name="mboa-give-back", daemon=True)
+    thread.start()
+    thread.join(GIVE_BACK_SECONDS)
 
 
 def _tell(

@@ -8,6 +8,7 @@ import subprocess
 import sys
 import time
 
+import psutil
 import pytest
 
 from mboa.client import Client, ZenohClient
@@ -119,3 +120,52 @@ def test_sigterm_or_ctrl_c_stops_every_process_and_gives_their_trials_back(zenoh
         assert study.trials(state="running") == [], "a stopped worker left a trial running"
         stopped = study.trials(state="abandoned") + study.trials(state="failed")
         assert {t.worker_id for t in stopped} <= {"rig-0", "rig-1"}
+
+
+def test_a_worker_stopped_while_asking_gives_back_the_trial_its_ask_created(zenoh_server):
+    """Ctrl-C while the worker waits for its ask: the server creates the trial all the same, and the stopping
+    worker repeats the ask with its request id and gives that trial up (abandoned: its theta is asked again),
+    so no trial of the stopped worker is left running until its lease runs out. The ask is held in flight
+    by freezing the server's compute processes (SIGSTOP) as soon as the worker has told its first episode
+    and asks again, and they are let go 1 s after the worker's Ctrl-C."""
+    with Client(zenoh_server.url) as client:
+        client.create_study(preset(name="slow", algorithm="boa"))
+    command = worker("--task", "cartpole", "--study", "slow", "--zenoh", zenoh_server.zenoh_endpoint)
+    process = subprocess.Popen(
+        command + ["--worker-id", "rig", "--processes", "1"],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    computing = psutil.Process(zenoh_server.process.pid).children(recursive=True)
+    assert computing, "the server should compute asks in processes of its own"
+    try:
+        while not process.stdout.readline().startswith("{"):  # the first (random) trial's episode is told
+            assert process.poll() is None, process.stderr.read()
+        for child in computing:  # the worker's second ask now waits for them
+            child.suspend()
+        time.sleep(0.5)
+        with ZenohClient(zenoh_server.zenoh_endpoint) as client:
+            assert len(client.get_study("slow").trials()) == 1, (
+                "the second ask was answered before the freeze"
+            )
+        process.send_signal(signal.SIGINT)
+        time.sleep(1.0)
+    finally:
+        for child in computing:
+            child.resume()
+    try:
+        process.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        pytest.fail("the worker command did not stop")
+    assert process.returncode == 130
+    with ZenohClient(zenoh_server.zenoh_endpoint) as client:
+        study = client.get_study("slow")
+        deadline = time.monotonic() + 5
+        while len(trials := study.trials()) < 2 and time.monotonic() < deadline:  # the ask's trial exists
+            time.sleep(0.05)
+    states = [(t.id, t.state) for t in trials]
+    assert [t.state for t in trials] == ["complete", "abandoned"], (states, process.stderr.read())
+    assert trials[1].worker_id == "rig"
