@@ -1,5 +1,6 @@
 """The GP fit's stopping tolerance (``gp.LIKELIHOOD_FTOL``): the fit of an ask at its default restarts, with
-the tolerance before (``--old``, 1e-12) and now, on the latency points of ``bench/peers.py``.
+the tolerance before (``--old``, 1e-12) and now, on the latency points of ``bench/peers.py``, by scipy's
+L-BFGS-B at every size (the compiled fit below ``gp.COMPILED_FIT_MAX_N`` trials stops by the same rule).
 
 For each test function (Branin, Hartmann-6, Levy-8), size n and repetition, the inputs are the peers
 benchmark's uniformly random points of the box mapped into [-1, 1]^d and the targets minus the function's
@@ -43,14 +44,14 @@ def counted_fit(X: np.ndarray, y: np.ndarray, constant: bool, ftol: float) -> tu
         calls["n"] += 1
         return objective(*args, **kwargs)
 
-    saved = gp.LIKELIHOOD_FTOL
-    gp.LIKELIHOOD_FTOL, gp._negative_lml_and_grad = ftol, counting
+    saved = gp.LIKELIHOOD_FTOL, gp.COMPILED_FIT_MAX_N
+    gp.LIKELIHOOD_FTOL, gp._negative_lml_and_grad, gp.COMPILED_FIT_MAX_N = ftol, counting, 0  # L-BFGS-B's fit
     try:
         started = time.perf_counter()
         fit = gp.fit_gp(X, y, None, restarts=gp_restarts(None, len(X)), rng=1, constant_mean=constant)
         seconds = time.perf_counter() - started
     finally:
-        gp.LIKELIHOOD_FTOL, gp._negative_lml_and_grad = saved, objective
+        (gp.LIKELIHOOD_FTOL, gp.COMPILED_FIT_MAX_N), gp._negative_lml_and_grad = saved, objective
     return fit, calls["n"], seconds
 
 
@@ -97,8 +98,8 @@ def main(argv: list[str] | None = None) -> int:
         ]
     )
     notes = (
-        "fit_gp (se kernel, the default restarts: 5 below 50 trials, 2 below 100, then 1; zero and constant "
-        "prior mean) on the latency points of bench/peers.py (Branin, Hartmann-6, Levy-8; "
+        "fit_gp by L-BFGS-B at every size (se kernel, the default restarts: 5 below 50 trials, 2 below 100, then "
+        "1; zero and constant prior mean) on the latency points of bench/peers.py (Branin, Hartmann-6, Levy-8; "
         f"{args.repetitions} repetitions each), L-BFGS-B's ftol {args.old:g} against {new:g}; means of a fit's "
         "likelihood evaluations and seconds, and the change of eq. 15 at the fitted hyperparameters.\n"
         f"machine: {platform.machine()}, {os.cpu_count()} cores (shared), Python {platform.python_version()}, "
