@@ -89,43 +89,53 @@ def _log_h(z):  # pragma: no cover - compiled
     return -0.5 * z * z - _LOG_SQRT_2PI - 2.0 * math.log(-z) + math.log1p(series)
 
 
-@numba.njit(cache=True, nogil=True)
-def _minus_acquisition(
-    points, X_scaled, inv_length, sf2, L, alpha, constant, beta, m_points, best, log_form
-):  # pragma: no cover - compiled
-    """Minus (log) EI at each row of ``points`` under the posterior (eq. 12-13) with training inputs
-    ``X_scaled = X / length_scales``, factor L of K + noise I, alpha = (K + noise I)^-1 (y - c - beta m)."""
+@numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})  # sums vectorize; NaN and inf kept
+def _posterior(points, X_scaled, inv_length, sf2, L, alpha, constant, beta, m_points):  # pragma: no cover
+    """Mean (eq. 12) and latent variance (eq. 13, clipped at 0) at each row of ``points``, with training
+    inputs ``X_scaled = X / length_scales``, L the factor of K + noise I, alpha = (K + noise I)^-1 (y - c - beta m)."""
     q, d = points.shape
     n = X_scaled.shape[0]
-    out = np.empty(q)
+    mean = np.empty(q)
+    var = np.empty(q)
     k = np.empty(n)
     v = np.empty(n)
     scaled = np.empty(d)
     for j in range(q):
         for a in range(d):
             scaled[a] = points[j, a] * inv_length[a]
-        mean = constant + beta * m_points[j]
+        total = constant + beta * m_points[j]
         for i in range(n):
             sq = 0.0
             for a in range(d):
                 diff = scaled[a] - X_scaled[i, a]
                 sq += diff * diff
             k[i] = sf2 * math.exp(-0.5 * sq)  # eq. 17
+            total += k[i] * alpha[i]  # eq. 12
         tail = 0.0
-        for i in range(n):
-            mean += k[i] * alpha[i]  # eq. 12
         for i in range(n):  # v = L^-1 k(X, x)
             t = k[i]
             for b in range(i):
                 t -= L[i, b] * v[b]
             v[i] = t / L[i, i]
             tail += v[i] * v[i]
-        var = max(sf2 - tail, 0.0)  # eq. 13
-        diff = mean - best
-        if var > 0.0:
-            sd = math.sqrt(var)
-            log_ei = math.log(sd) + _log_h(diff / sd)
-            out[j] = -log_ei if log_form else -(sd * math.exp(_log_h(diff / sd)))
+        mean[j] = total
+        var[j] = max(sf2 - tail, 0.0)  # eq. 13
+    return mean, var
+
+
+@numba.njit(cache=True, nogil=True)
+def _minus_acquisition(
+    points, X_scaled, inv_length, sf2, L, alpha, constant, beta, m_points, best, log_form
+):  # pragma: no cover - compiled
+    """Minus (log) EI (eq. 5-6) at each row of ``points`` under the posterior of :func:`_posterior`."""
+    mean, var = _posterior(points, X_scaled, inv_length, sf2, L, alpha, constant, beta, m_points)
+    out = np.empty(len(mean))
+    for j in range(len(mean)):
+        diff = mean[j] - best
+        if var[j] > 0.0:
+            sd = math.sqrt(var[j])
+            log_h = _log_h(diff / sd)
+            out[j] = -(math.log(sd) + log_h) if log_form else -(sd * math.exp(log_h))
         elif log_form:
             out[j] = -math.log(diff) if diff > 0.0 else np.inf
         else:
