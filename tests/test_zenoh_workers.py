@@ -20,6 +20,18 @@ def worker(*args: str) -> list[str]:
     return [sys.executable, "-m", "mboa", "worker", *args]
 
 
+def cartpole_worker(zenoh_server, study: str, processes: int) -> subprocess.Popen:
+    """``mboa worker`` on cart-pole over Zenoh with worker id ``rig``, its output piped."""
+    command = worker("--task", "cartpole", "--study", study, "--zenoh", zenoh_server.zenoh_endpoint)
+    return subprocess.Popen(
+        [*command, "--worker-id", "rig", "--processes", str(processes)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
 def episode_lines(stdout: str) -> list[dict]:
     return [json.loads(line) for line in stdout.splitlines() if line.startswith("{")]
 
@@ -90,14 +102,7 @@ def test_the_exit_status_of_processes_reflects_a_failed_worker(zenoh_server):
 def test_sigterm_or_ctrl_c_stops_every_process_and_gives_their_trials_back(zenoh_server, stop):
     with Client(zenoh_server.url) as client:
         client.create_study(preset(name="pole", algorithm="boa", acquisition={"budget": 60}))
-    command = worker("--task", "cartpole", "--study", "pole", "--zenoh", zenoh_server.zenoh_endpoint)
-    process = subprocess.Popen(
-        command + ["--worker-id", "rig", "--processes", "2"],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    process = cartpole_worker(zenoh_server, "pole", processes=2)
     seen: set[str] = set()
     deadline = time.monotonic() + 120
     while seen != {"rig-0", "rig-1"} and time.monotonic() < deadline:
@@ -130,14 +135,7 @@ def test_a_worker_stopped_while_asking_gives_back_the_trial_its_ask_created(zeno
     and asks again, and they are let go 1 s after the worker's Ctrl-C."""
     with Client(zenoh_server.url) as client:
         client.create_study(preset(name="slow", algorithm="boa"))
-    command = worker("--task", "cartpole", "--study", "slow", "--zenoh", zenoh_server.zenoh_endpoint)
-    process = subprocess.Popen(
-        command + ["--worker-id", "rig", "--processes", "1"],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    process = cartpole_worker(zenoh_server, "slow", processes=1)
     computing = psutil.Process(zenoh_server.process.pid).children(recursive=True)
     assert computing, "the server should compute asks in processes of its own"
     try:
