@@ -81,7 +81,7 @@ def _scipy_fit(X, y, m, constant, kernel, starts, bounds) -> float:
 def test_the_compiled_fit_finds_the_maxima_l_bfgs_b_finds(kernel: str) -> None:
     """Branin, Hartmann-6 and Levy-8 at 4-60 trials (6 point sets each), the zero, constant and a
     model-based mean, 5 starts each (the default ones of fit_gp): the compiled fit's eq. 15 is that of
-    L-BFGS-B from the same starts (to 1e-6) in most of the 378 problems, and better at least as often as
+    L-BFGS-B from the same starts (to 1e-6) in most of the 324 problems, and better at least as often as
     worse (eq. 15 has several maxima, and two methods from one start can end on different ones)."""
     same = better = worse = 0
     for problem, n, rep in itertools.product(PROBLEMS.values(), (4, 8, 15, 25, 40, 60), range(10, 16)):
