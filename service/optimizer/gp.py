@@ -78,7 +78,7 @@ JITTER_MAX: float = 1e-3
 #: likelihood by less than ``LIKELIHOOD_FTOL * max(1, |eq. 15|)``. At 1e-12 (before) a fit at 400 trials could
 #: spend three quarters of its evaluations on steps of ~1e-8 nats, the rounding noise of eq. 15 there (a
 #: Branin fit: 99 evaluations, within 1e-6 nats of its optimum after 24; 26 at 1e-10). On the 90 fits of
-#: docs/results/gp_fit_tolerance.md (25-400 trials) it saved 7-29 % of the evaluations, and eq. 15 at the
+#: docs/results/gp_fit_tolerance.md (25-400 trials) it saved 6-29 % of the evaluations, and eq. 15 at the
 #: fitted hyperparameters moved by at most 6.9e-8 nats.
 LIKELIHOOD_FTOL: float = 1e-10
 #: Fits of fewer trials run compiled (gp_fit_kernel.py), at and above it by scipy's L-BFGS-B: at 100 trials
