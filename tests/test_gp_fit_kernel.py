@@ -16,20 +16,21 @@ from mboa.service.optimizer.gp import (
     _log_bounds,
     _objective,
     _PairTerms,
-    _pairwise_sq_diffs,
     fit_gp,
     log_marginal_likelihood,
 )
 
 
-def _stack(X: np.ndarray, kernel: str) -> np.ndarray:
-    return np.ascontiguousarray(np.moveaxis(_pairwise_sq_diffs(X, kernel), 2, 0))
-
-
 def _compiled(theta, X, y, m, constant, kernel):
     grad = np.empty_like(theta)
     value, ok = gp_fit_kernel.negative_lml_and_grad(
-        theta, _stack(X, kernel), y, np.zeros(len(y)) if m is None else m, m is not None, constant, grad
+        theta,
+        _PairTerms(X, kernel).stacked(),
+        y,
+        np.zeros(len(y)) if m is None else m,
+        m is not None,
+        constant,
+        grad,
     )
     return value, grad, ok
 

@@ -432,6 +432,12 @@ class _PairTerms:
         self.Kf = np.empty((n, n))
         self.Ky = np.empty((n, n))
 
+    def stacked(self) -> np.ndarray:
+        """The squared differences as one C-ordered (n, n) matrix per length scale, shape (p, n, n): what the
+        compiled fit (``gp_fit_kernel``) reads."""
+        n, p = self.n, self.n_length
+        return self.D2[None] if p == 1 else np.ascontiguousarray(self.D2.T.reshape(p, n, n))
+
     def signal_kernel(self, sf2: float, inv_l2: np.ndarray) -> np.ndarray:
         """``Kf = sf2 * exp(-0.5 * sum_k rho_k D2_k)`` (eq. 17 times sf2, ``rho_k = 1 / l_k^2``), in ``self.Kf``."""
         Kf = self.Kf
@@ -634,7 +640,7 @@ def fit_gp(
 
     terms = _PairTerms(X, kernel)
     if n < COMPILED_FIT_MAX_N:  # every start in one compiled call (gp_fit_kernel.py)
-        best_theta = _compiled_best_of_starts(X, kernel, y, m, constant_mean, starts, bounds)
+        best_theta = _compiled_best_of_starts(terms, y, m, constant_mean, starts, bounds)
     else:
         best_theta = best_of_starts(_negative_lml_and_grad, (terms, y, m, constant_mean), starts, bounds)
     value, _, beta, clipped, c = _objective(best_theta, terms, y, m, constant_mean)
@@ -648,8 +654,7 @@ def fit_gp(
 
 
 def _compiled_best_of_starts(
-    X: np.ndarray,
-    kernel: str,
+    terms: _PairTerms,
     y: np.ndarray,
     m: np.ndarray | None,
     constant_mean: bool,
@@ -660,14 +665,12 @@ def _compiled_best_of_starts(
     (``gp_fit_kernel.minimize_from_starts``), clipped into ``bounds``."""
     from mboa.service.optimizer import gp_fit_kernel  # numba is imported on first use only
 
-    D2 = _pairwise_sq_diffs(X, kernel)  # (n, n, p)
-    D2 = np.ascontiguousarray(np.moveaxis(D2, 2, 0))  # (p, n, n): one matrix per length scale
     prior = np.zeros(len(y)) if m is None else m
     theta, value, _ = gp_fit_kernel.minimize_from_starts(
         np.array(starts, dtype=float),
         np.ascontiguousarray(bounds[:, 0]),
         np.ascontiguousarray(bounds[:, 1]),
-        D2,
+        terms.stacked(),
         y,
         prior,
         m is not None,
