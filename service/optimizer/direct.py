@@ -158,7 +158,6 @@ def _potentially_optimal(
     candidates: np.ndarray,
     f_min: float,
     eps: float,
-    d: int,
     locally_biased: bool,
     group_size: np.ndarray,
 ) -> np.ndarray:
@@ -174,8 +173,6 @@ def _potentially_optimal(
         Lowest value found so far (over all rectangles).
     eps : float
         Relative improvement demanded by the ``K`` / epsilon condition.
-    d : int
-        Dimension.
     locally_biased : bool
         DIRECT-L (one rectangle per group) or original DIRECT (all ties of the group minimum).
     group_size : numpy.ndarray
@@ -244,8 +241,7 @@ def _select_numpy(
     divisible = np.flatnonzero(min_level[:n] < max_level)
     if divisible.size == 0:
         return divisible
-    d = levels.shape[1]
-    chosen = _potentially_optimal(keys, values, divisible, f_min, eps, d, locally_biased, group_size)
+    chosen = _potentially_optimal(keys, values, divisible, f_min, eps, locally_biased, group_size)
     costs = 2 * np.count_nonzero(levels[chosen] == min_level[chosen][:, None], axis=1)
     return chosen[_fit_budget(costs, remaining)]
 
