@@ -623,21 +623,29 @@ def paired_constant_table(results: dict, task_names, methods, seeds) -> str:
     """For each method run with and without ``-constant``: the mean return over all its episodes, paired by
     seed, as gp.mean constant minus zero, with the 95% t interval of the paired difference."""
     pairs = [(m + CONSTANT, m) for m in methods if m + CONSTANT in methods]
+    return paired_table(
+        results, task_names, pairs, seeds, "gp.mean constant minus zero", ("constant", "zero")
+    )
+
+
+def paired_table(results: dict, task_names, pairs, seeds, difference: str, columns: tuple[str, str]) -> str:
+    """The mean return over all episodes of each pair ``(a, b)`` of methods, paired by seed: a minus b (the
+    ``difference`` named), with the 95% t interval of the paired difference; "" without pairs."""
     if not pairs:
         return ""
     lines = [
-        f"Mean return over every episode, paired by seed ({len(seeds)} seeds): gp.mean constant minus zero, "
+        f"Mean return over every episode, paired by seed ({len(seeds)} seeds): {difference}, "
         "with the 95% t interval of the paired difference\n",
-        "| task | pair | constant | zero | difference (95% interval) |",
+        f"| task | pair | {columns[0]} | {columns[1]} | difference (95% interval) |",
         "|---|---|---|---|---|",
     ]
     for task in task_names:
-        for constant, zero in pairs:
-            a = np.array([np.mean(results[(task, constant, s)]) for s in seeds])
-            b = np.array([np.mean(results[(task, zero, s)]) for s in seeds])
+        for first, second in pairs:
+            a = np.array([np.mean(results[(task, first, s)]) for s in seeds])
+            b = np.array([np.mean(results[(task, second, s)]) for s in seeds])
             mean, half = mean_ci(a - b)
             lines.append(
-                f"| {task} | {constant} - {zero} | {a.mean():.1f} | {b.mean():.1f} | "
+                f"| {task} | {first} - {second} | {a.mean():.1f} | {b.mean():.1f} | "
                 f"{mean:+.1f} ({mean - half:+.1f}, {mean + half:+.1f}) |"
             )
     return "\n".join(lines)

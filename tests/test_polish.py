@@ -155,6 +155,64 @@ def test_the_starts_are_the_best_distinct_points_apart_from_one_another():
     np.testing.assert_array_equal(polish_starts(points, values, 10, 0.0, width), [1, 3, 0, 5])
 
 
+def two_basins(P: np.ndarray) -> np.ndarray:
+    """A shallow basin at (-0.6, -0.6) (minimum 0.5) and a deep one at (0.62, 0.58) (minimum 0)."""
+    shallow = 0.5 + np.sum((P - np.array([-0.6, -0.6])) ** 2, axis=1)
+    deep = 3.0 * np.sum((P - np.array([0.62, 0.58])) ** 2, axis=1)
+    return np.minimum(shallow, deep)
+
+
+def test_an_extra_start_reaches_the_basin_that_no_direct_point_leads_to():
+    points = np.array([[-0.5, -0.5], [-0.7, -0.4]])  # DIRECT's points, both in the shallow basin
+    values = two_basins(points)
+    alone = polish_minimize(two_basins, box(2), points, values, 200)
+    assert np.abs(alone.x - [-0.6, -0.6]).max() < 1e-5  # the shallow basin's minimum
+    extra = polish_minimize(two_basins, box(2), points, values, 200, extra_starts=np.array([[0.4, 0.3]]))
+    assert extra.n_starts == 3
+    assert np.abs(extra.x - [0.62, 0.58]).max() < 1e-5 and extra.fun < 1e-9
+    assert extra.fun == two_basins(extra.x[None])[0]
+
+
+def test_an_extra_start_outside_the_box_is_clipped_into_it():
+    seen = Counted(quadratic(np.array([1.3, 0.2]), np.ones(2)))
+    points = np.array([[-0.5, -0.5]])
+    polished = polish_minimize(
+        seen, box(2), points, seen.f(points), 60, n_starts=0, extra_starts=[[3.0, 0.2]]
+    )
+    assert polished.n_starts == 1 and seen.calls  # only the extra start, from the box's face
+    np.testing.assert_allclose(polished.x, [1.0, 0.2], atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_no_polished_point_is_within_the_avoid_distance_of_an_avoided_point(seed):
+    rng = np.random.default_rng([seed, 77])
+    d = int(rng.integers(1, 4))
+    centre = rng.uniform(-0.8, 0.8, d)
+    f = quadratic(centre, rng.uniform(0.5, 3, d))
+    direct = direct_minimize(f, box(d), 60)
+    avoid = np.vstack([centre, rng.uniform(-1, 1, (3, d))])  # the minimum itself is avoided
+    distance = float(10 ** rng.uniform(-4, -1))
+    polished = polish_minimize(
+        f,
+        box(d),
+        direct.points,
+        direct.values,
+        300,
+        extra_starts=centre[None],
+        avoid=avoid,
+        avoid_distance=distance,
+    )
+    assert polished.fun <= np.min(direct.values)
+    if polished.improved:  # a polished point: never the avoided minimum, nor anything that near it
+        assert np.abs(avoid - polished.x).max(axis=1).min() > distance
+        assert polished.fun == f(polished.x[None])[0]
+    else:
+        np.testing.assert_array_equal(polished.x, direct.points[np.argmin(direct.values)])
+    # the same search with nothing avoided reaches the minimum
+    free = polish_minimize(f, box(d), direct.points, direct.values, 300, extra_starts=centre[None])
+    assert free.fun <= polished.fun and np.abs(free.x - centre).max() < 1e-6
+
+
 # -- the optimizer -----------------------------------------------------------------------------------------
 def black_box_spec(d: int, seed: int = 0, **acquisition) -> StudySpec:
     """A BOA study of a d-parameter black box (no model)."""
@@ -320,6 +378,54 @@ def test_with_the_polish_off_the_proposal_is_directs_best_point_as_before():
     assert suggestion.info.polish_evaluations == 0 and suggestion.info.polish_improved is None
 
 
+@pytest.mark.parametrize("n", [6, 15])
+def test_the_polish_starts_from_the_incumbent_too_and_avoids_every_completed_theta(n):
+    """The ask replayed from direct.py and polish.py alone: DIRECT's base and refining searches, then the
+    polish from DIRECT's best points and from the completed theta of the highest posterior mean (eq. 12),
+    no result within POLISH_AVOID_DISTANCE of a completed theta; the proposal bit for bit."""
+    from mboa.service.optimizer.mboa import POLISH_AVOID_DISTANCE, POLISH_MARGIN, polish_budget
+
+    spec = black_box_spec(3)
+    optimizer = told(spec, n)
+    suggestion = optimizer.ask()
+    data = optimizer.data_version()
+    best = float(data.y.max())
+
+    def minus_log_ei(points):
+        return acquisition_kernel.minus_acquisition(data.posterior, points, None, best, True)
+
+    base_budget, refine_budget = optimizer._budget_split()
+    base = direct_minimize(minus_log_ei, box(3), base_budget, locally_biased=spec.acquisition.locally_biased)
+    result = direct_minimize(
+        minus_log_ei,
+        box(3),
+        len(base.partition[0]) + refine_budget,
+        locally_biased=spec.acquisition.locally_biased,
+        start=base.partition,
+    )
+    mean, _ = data.posterior.predict(data.X)
+    incumbent = data.X[np.argmax(mean)]
+    polished = polish_minimize(
+        minus_log_ei,
+        box(3),
+        result.points,
+        result.values,
+        polish_budget(spec),
+        extra_starts=incumbent[None],
+        avoid=data.X,
+        avoid_distance=POLISH_AVOID_DISTANCE,
+    )
+    assert polished.n_starts == 4  # DIRECT's best 3 distinct points and the incumbent
+    direct_best = float(np.min(result.values))
+    if polished.improved and polished.fun < direct_best - POLISH_MARGIN * max(1.0, abs(direct_best)):
+        expected = polished.x
+        assert np.abs(data.X - expected).max(axis=1).min() > POLISH_AVOID_DISTANCE
+    else:
+        expected = result.points[np.argsort(result.values, kind="stable")[0]]
+    np.testing.assert_array_equal(suggestion.theta, expected)
+    assert suggestion.info.polish_evaluations == polished.n_evaluations
+
+
 def branin_return(theta: np.ndarray) -> float:
     """Minus Branin on [-5, 10] x [0, 15], from theta in [-1, 1]^2 (maximum -0.397887)."""
     x1, x2 = 7.5 * theta[0] + 2.5, 7.5 * theta[1] + 7.5
@@ -329,13 +435,19 @@ def branin_return(theta: np.ndarray) -> float:
 
 def repeated_completed_thetas(polish: bool, n: int) -> list:
     """The proposals of a noisy-Branin BOA study (acquisition budget 100) bit-identical to an earlier
-    completed theta."""
+    completed theta, each with the log EI (eq. 5-6) of its ask as a function of theta."""
     optimizer, rng = Optimizer(black_box_spec(2, polish=polish)), np.random.default_rng(1)
     seen, repeats = set(), []
     for _ in range(n):
         s = optimizer.ask()
-        if s.theta.tobytes() in seen:
-            repeats.append(s)
+        if s.theta.tobytes() in seen:  # no running trial: the posterior of the completed trials is the ask's
+            data = optimizer.data_version()
+            posterior, best = data.posterior, float(data.y.max())
+
+            def log_ei(x, posterior=posterior, best=best):
+                return float(log_expected_improvement(*posterior.predict(x[None]), best)[0])
+
+            repeats.append((s, log_ei))
         optimizer.tell(s.key, branin_return(s.theta) + rng.normal())
         seen.add(s.theta.tobytes())
     return repeats
@@ -344,12 +456,19 @@ def repeated_completed_thetas(polish: bool, n: int) -> list:
 def test_with_the_polish_a_completed_theta_is_proposed_again_only_where_the_acquisition_prefers_it():
     """Without the polish every proposal is a centre of DIRECT's ternary grid, and the grid gives the same
     centres again: 20 of these 120 proposals with the polish off (measured, not asserted). With the polish,
-    a proposal repeats a completed theta only where the polished acquisition's maximum lies on the box's
-    boundary, which is exactly representable, so the polished point is that theta (here once: the 5th ask
-    goes to the corner (-1, 1) as the 4th did): never an interior point, never a DIRECT centre the polish
-    could not improve on."""
+    a proposal repeats a completed theta only where the acquisition's local maximum lies within
+    POLISH_AVOID_DISTANCE of it, so that the better point is that policy again: L-BFGS-B (scipy, on the
+    ask's log EI) from the repeated theta ends that near it. Here once: the 36th ask, whose local maximum is
+    6.4e-4 from the completed theta DIRECT evaluated."""
+    from scipy.optimize import minimize
+
+    from mboa.service.optimizer.mboa import POLISH_AVOID_DISTANCE
+
     repeats = repeated_completed_thetas(True, 120)
     assert len(repeats) <= 2
-    for s in repeats:
-        assert s.info.source == "acquisition" and s.info.polish_improved
-        assert np.any(np.abs(s.theta) == 1.0), f"an interior theta was proposed again: {s.theta}"
+    for s, log_ei in repeats:
+        assert s.info.source == "acquisition"
+        assert log_ei(s.theta) == pytest.approx(s.info.acquisition, rel=1e-9, abs=1e-12)
+        local = minimize(lambda x, f=log_ei: -f(x), s.theta, method="L-BFGS-B", bounds=box(2))
+        assert -local.fun >= s.info.acquisition - 1e-9 * abs(s.info.acquisition)
+        assert np.abs(local.x - s.theta).max() <= POLISH_AVOID_DISTANCE, (s.theta, local.x)

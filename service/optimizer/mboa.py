@@ -88,6 +88,17 @@ RUNNING_SEPARATION = 1e-6
 # The polished point replaces DIRECT's only when better by more than this (relative, at least absolute):
 # an acquisition flat to rounding (log EI of -1.8e-4 both, early in a study) is no reason to leave the grid.
 POLISH_MARGIN = 1e-9
+# The polish also starts from the incumbent, the completed theta of the highest posterior mean (eq. 12), as
+# well as from DIRECT's best points: next to the incumbent the acquisition's hill is where a study refines its
+# best policy, and DIRECT's grid has only coarse centres there. BOA's median simple regret after 60 trials
+# over 20 seeds went from 4.7e-3 to 1.2e-3 on Hartmann-6 and from 4.9e-4 to 3.1e-4 on Branin, after 80
+# trials from 1.26 to 1.10 on Levy-8 (docs/results/polish_incumbent.md).
+POLISH_FROM_INCUMBENT = True
+# No polished point within this distance (max-norm) of a completed theta is proposed: it is that policy
+# again. Without it the start from the incumbent climbs to points 1e-7-1e-4 from it, and each such trial
+# tells the GP little: BOA's median regret on Branin after 60 trials was 1.1e-2 with no distance, 2.9e-3 at
+# 1e-4 and 3.1e-4 at 1e-3 (20 seeds). 1e-3 of [-1, 1] is below the refinement those regrets need.
+POLISH_AVOID_DISTANCE = 1e-3
 # Entropy tag of the generator of one data version (model rollouts' random numbers, GP restarts): a seed
 # sequence of another length than the per-key one [seed, key] of the initial design, so the two never meet.
 DATA_VERSION_STREAM = 1
@@ -735,6 +746,9 @@ class Optimizer:
                 result.points[free],
                 result.values[free],
                 polish_budget(self.spec),
+                extra_starts=self._incumbent(data) if POLISH_FROM_INCUMBENT else None,
+                avoid=data.X,
+                avoid_distance=POLISH_AVOID_DISTANCE,
             )
             best_free = float(np.min(result.values[free]))
             better = polished.improved and polished.fun < best_free - POLISH_MARGIN * max(1.0, abs(best_free))
@@ -905,6 +919,12 @@ class Optimizer:
         beta_fit = fit(m_own_start, y)  # eq. 16 against each episode's own first state
         around = fit(None, y - beta_fit.beta * m)  # eq. 15 at that beta
         return replace(around, beta=beta_fit.beta, beta_clipped=beta_fit.beta_clipped)
+
+    @staticmethod
+    def _incumbent(data: DataVersion) -> np.ndarray:
+        """``(1, d)``: the completed theta of the highest posterior mean (eq. 12), the polish's extra start."""
+        mean, _ = data.posterior.predict(data.X, data.m_observed)
+        return data.X[int(np.argmax(mean))][None]
 
     @staticmethod
     def _away_from(points: np.ndarray, running: np.ndarray, tolerance: float) -> np.ndarray:

@@ -116,6 +116,9 @@ def polish_minimize(
     n_starts: int = 3,
     separation: float = START_SEPARATION,
     step: float = FD_STEP,
+    extra_starts: np.ndarray | None = None,
+    avoid: np.ndarray | None = None,
+    avoid_distance: float = 0.0,
 ) -> PolishResult:
     """Polish the best few of DIRECT's points with L-BFGS-B inside the box; never worse than DIRECT's best.
 
@@ -142,6 +145,13 @@ def polish_minimize(
     step : float, optional
         Finite-difference step (default :data:`FD_STEP`), forward, backward where the forward point would
         leave the box.
+    extra_starts : numpy.ndarray, optional
+        ``(k, d)`` further starting points inside the box, polished after DIRECT's (for MBOA: the best
+        completed theta, from which the polish climbs the acquisition's hill next to the incumbent, where
+        DIRECT's grid has only coarse centres).
+    avoid, avoid_distance : numpy.ndarray and float, optional
+        ``(q, d)`` points (the completed thetas) near which no polished point is the result: a point within
+        ``avoid_distance`` (max-norm) of one of them is evaluated but never returned (0: none avoided).
 
     Returns
     -------
@@ -153,11 +163,15 @@ def polish_minimize(
     d = len(low)
     points = np.asarray(points, dtype=float).reshape(-1, d)
     values = np.asarray(values, dtype=float).reshape(-1)
-    starts = polish_starts(points, values, n_starts, separation, high - low)
     budget = int(max_evaluations)
-    if not len(starts):  # nothing finite: nothing to compare with, DIRECT's first point as DIRECT returns it
+    if not np.isfinite(values).any():  # nothing to compare with: DIRECT's first point as DIRECT returns it
         return PolishResult(points[0].copy(), float(values[0]), False, 0, 0, 0)
-    direct_best = int(starts[0])
+    direct_best = int(polish_starts(points, values, 1, 0.0, high - low)[0])  # the first best, as DIRECT's
+    starts = polish_starts(points, values, n_starts, separation, high - low)
+    start_points = [points[i] for i in starts.tolist()]
+    if extra_starts is not None:
+        start_points += list(np.clip(np.asarray(extra_starts, dtype=float).reshape(-1, d), low, high))
+    avoided = np.empty((0, d)) if avoid is None or avoid_distance <= 0 else np.asarray(avoid).reshape(-1, d)
     best = {"x": points[direct_best].copy(), "f": float(values[direct_best])}
     used = {"points": 0, "calls": 0}
     eye = np.eye(d)
@@ -172,8 +186,12 @@ def polish_minimize(
         used["points"] += d + 1
         used["calls"] += 1
         finite = np.isfinite(f)
-        if finite.any():
-            at = int(np.argmin(np.where(finite, f, np.inf)))
+        eligible = finite
+        if len(avoided):  # a point this near a completed theta is that policy again: never the result
+            gap = np.abs(batch[:, None, :] - avoided[None, :, :]).max(axis=2).min(axis=1)
+            eligible = finite & (gap > avoid_distance)
+        if eligible.any():
+            at = int(np.argmin(np.where(eligible, f, np.inf)))
             if f[at] < best["f"]:
                 best["x"], best["f"] = batch[at].copy(), float(f[at])
         if not finite.all():
@@ -181,8 +199,8 @@ def polish_minimize(
         return float(f[0]), (f[1:] - f[0]) / (np.diagonal(batch[1:]) - x)  # the steps as rounded
 
     n_done = 0
-    for j, index in enumerate(starts.tolist()):
-        share = (budget - used["points"]) // (len(starts) - j)
+    for j, start in enumerate(start_points):
+        share = (budget - used["points"]) // (len(start_points) - j)
         if share < d + 1:
             continue
         allowance = used["points"] + share
@@ -190,7 +208,7 @@ def polish_minimize(
         with contextlib.suppress(_OutOfBudget):  # the start ends there; its best point is kept
             minimize(
                 value_and_gradient,
-                points[index],
+                start,
                 args=(allowance,),
                 jac=True,
                 method="L-BFGS-B",
