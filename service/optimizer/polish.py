@@ -186,14 +186,13 @@ def polish_minimize(
         used["points"] += d + 1
         used["calls"] += 1
         finite = np.isfinite(f)
-        eligible = finite
-        if len(avoided):  # a point this near a completed theta is that policy again: never the result
-            gap = np.abs(batch[:, None, :] - avoided[None, :, :]).max(axis=2).min(axis=1)
-            eligible = finite & (gap > avoid_distance)
-        if eligible.any():
-            at = int(np.argmin(np.where(eligible, f, np.inf)))
-            if f[at] < best["f"]:
+        candidate = np.where(finite, f, np.inf)
+        while candidate.min() < best["f"]:  # the batch's best points, best first, until one may be the result
+            at = int(np.argmin(candidate))
+            if not len(avoided) or np.abs(avoided - batch[at]).max(axis=1).min() > avoid_distance:
                 best["x"], best["f"] = batch[at].copy(), float(f[at])
+                break
+            candidate[at] = np.inf  # this near a completed theta: that policy again, never the result
         if not finite.all():
             raise _OutOfBudget  # garbage: this start ends here
         return float(f[0]), (f[1:] - f[0]) / (np.diagonal(batch[1:]) - x)  # the steps as rounded
