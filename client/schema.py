@@ -543,7 +543,9 @@ class AcquisitionSpec(_Strict):
     polish: bool = Field(
         default=True,
         description="after DIRECT, polish the acquisition by L-BFGS-B from DIRECT's best 3 distinct points "
-        "inside [-1, 1]^d; the proposal is the polished point only where it is strictly better",
+        "and from the completed theta of the highest posterior mean, inside [-1, 1]^d; the proposal is the "
+        "polished point only where it is strictly better, and never within 1e-3 (max-norm) of a completed "
+        "theta",
     )
     polish_budget: int | None = Field(
         default=None,

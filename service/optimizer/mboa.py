@@ -21,9 +21,11 @@ Each ask runs the steps of Algorithm 2, each a function of its own module:
    then each ask's own search, which values the base search's rectangles under its own acquisition (with
    its running trials, step 6) and divides them further for the remaining 10% (DIRECT warm-started).
    Then a local polish (``polish_minimize``, polish.py): L-BFGS-B from DIRECT's best 3 distinct points that
-   are not running thetas, on the same acquisition, each gradient a forward difference evaluated as one
-   batch; the polished point is the proposal where it is better than every such DIRECT point by more than
-   POLISH_MARGIN and not within RUNNING_SEPARATION of a running theta (``acquisition.polish``, on by default).
+   are not running thetas and from the incumbent (the completed theta of the highest posterior mean), on the
+   same acquisition, each gradient a forward difference evaluated as one batch, never returning a point
+   within POLISH_AVOID_DISTANCE of a completed theta; the polished point is the proposal where it is better
+   than every such DIRECT point by more than POLISH_MARGIN and not within RUNNING_SEPARATION of a running
+   theta (``acquisition.polish``, on by default).
 6. Running trials: every theta handed out and not yet told is conditioned on as a "kriging believer"
    pseudo-observation (its value set to the posterior mean), which shrinks the variance there, so parallel
    workers get different thetas; a suggestion is never equal to a running theta.

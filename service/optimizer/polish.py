@@ -5,9 +5,11 @@ acquisition.py) over [-1, 1]^d with DIRECT (paper section 4.1; direct.py). Every
 the centre of a rectangle of its ternary grid, so without a local step every proposal is such a centre:
 close to the acquisition's maximum only to the side of the smallest rectangle there, and bit-identical to
 an earlier proposal whenever the grid gives the same centre again. :func:`polish_minimize` goes on from the
-best few *distinct* DIRECT points with L-BFGS-B (:func:`scipy.optimize.minimize`, box bounds) on the same
-batch objective (minus the acquisition), and returns the best point it saw, or DIRECT's own best when it
-saw nothing strictly better, so it is never worse than DIRECT alone.
+best few *distinct* DIRECT points, and from any further starts the caller gives (the optimizer gives the
+incumbent, its best completed theta), with L-BFGS-B (:func:`scipy.optimize.minimize`, box bounds) on the
+same batch objective (minus the acquisition), and returns the best point it saw that is not within
+``avoid_distance`` of an avoided point (the completed thetas), or DIRECT's own best when it saw nothing
+strictly better, so it is never worse than DIRECT alone.
 
 The gradient is a finite difference: the centre and its d perturbed points (one per coordinate, forward,
 backward at an upper bound, so every point stays inside the box) are evaluated in *one* call of the batch
