@@ -349,6 +349,31 @@ def test_mboa_polishes_through_the_model_mean_memo_and_is_not_worse_than_direct(
     assert 0 < added <= with_polish.info.polish_evaluations
 
 
+def replayed_direct(optimizer: Optimizer):
+    """The data version of ``optimizer``'s last ask (no running trial), minus its log EI as the optimizer
+    evaluates it (the compiled form of predict and log EI), and DIRECT's search of that ask replayed from
+    direct.py alone: the data version's base search, then the ask's own search warm-started from its
+    rectangles."""
+    spec, data = optimizer.spec, optimizer.data_version()
+    best = float(data.y.max())
+
+    def minus_log_ei(points):
+        return acquisition_kernel.minus_acquisition(data.posterior, points, None, best, True)
+
+    base_budget, refine_budget = optimizer._budget_split()
+    assert refine_budget > 0
+    d, biased = optimizer.d, spec.acquisition.locally_biased
+    base = direct_minimize(minus_log_ei, box(d), base_budget, locally_biased=biased)
+    result = direct_minimize(
+        minus_log_ei,
+        box(d),
+        len(base.partition[0]) + refine_budget,
+        locally_biased=biased,
+        start=base.partition,
+    )
+    return data, minus_log_ei, result
+
+
 def test_with_the_polish_off_the_proposal_is_directs_best_point_as_before():
     """The search _acquire made before the polish, replayed here from direct.py alone: the base search of
     the data version, then the ask's own search warm-started from its rectangles; the proposal is the
@@ -356,22 +381,7 @@ def test_with_the_polish_off_the_proposal_is_directs_best_point_as_before():
     spec = black_box_spec(3, polish=False)
     optimizer = told(spec, 9)
     suggestion = optimizer.ask()
-    data = optimizer.data_version()
-    best = float(data.y.max())
-
-    def minus_log_ei(points):  # as the optimizer evaluates it (the compiled form of predict and log EI)
-        return acquisition_kernel.minus_acquisition(data.posterior, points, None, best, True)
-
-    base_budget, refine_budget = optimizer._budget_split()
-    assert refine_budget > 0
-    base = direct_minimize(minus_log_ei, box(3), base_budget, locally_biased=spec.acquisition.locally_biased)
-    result = direct_minimize(
-        minus_log_ei,
-        box(3),
-        len(base.partition[0]) + refine_budget,
-        locally_biased=spec.acquisition.locally_biased,
-        start=base.partition,
-    )
+    _, _, result = replayed_direct(optimizer)
     first_best = int(np.argsort(result.values, kind="stable")[0])
     np.testing.assert_array_equal(suggestion.theta, result.points[first_best])
     assert suggestion.info.acquisition == -float(result.values[first_best])
@@ -388,21 +398,7 @@ def test_the_polish_starts_from_the_incumbent_too_and_avoids_every_completed_the
     spec = black_box_spec(3)
     optimizer = told(spec, n)
     suggestion = optimizer.ask()
-    data = optimizer.data_version()
-    best = float(data.y.max())
-
-    def minus_log_ei(points):
-        return acquisition_kernel.minus_acquisition(data.posterior, points, None, best, True)
-
-    base_budget, refine_budget = optimizer._budget_split()
-    base = direct_minimize(minus_log_ei, box(3), base_budget, locally_biased=spec.acquisition.locally_biased)
-    result = direct_minimize(
-        minus_log_ei,
-        box(3),
-        len(base.partition[0]) + refine_budget,
-        locally_biased=spec.acquisition.locally_biased,
-        start=base.partition,
-    )
+    data, minus_log_ei, result = replayed_direct(optimizer)
     mean, _ = data.posterior.predict(data.X)
     incumbent = data.X[np.argmax(mean)]
     polished = polish_minimize(
