@@ -65,7 +65,10 @@ def test_the_compiled_objective_adds_the_same_jitter() -> None:
     value, grad, *_ = _objective(theta, _PairTerms(X, "se"), y, None)
     compiled, compiled_grad, ok = _compiled(theta, X, y, None, False, "se")
     assert ok
-    assert compiled == pytest.approx(value, rel=1e-7)
+    # K + jitter I has a condition number of about 8e10 here, so eq. 15's y^T Ky^-1 y (about 4e10) is
+    # known to about 8e10 * 1e-16 relative in either form: 1e-5 leaves room for that, and is still far below
+    # what a missing or different jitter changes (the value moves by a factor of about 10 per decade).
+    assert compiled == pytest.approx(value, rel=1e-5)
     # The noise's derivative is sn2 tr(W); those of the signal variance and the length scale are sums of
     # W * K over a singular K, differences of terms of 1e10 that round differently in the two forms.
     assert compiled_grad[-1] == pytest.approx(grad[-1], rel=1e-6)
