@@ -60,7 +60,7 @@ class PolishResult:
     n_calls : int
         Calls of the batch objective (one per L-BFGS-B function-and-gradient evaluation).
     n_starts : int
-        Starts polished (the distinct DIRECT points it went on from).
+        Starts polished (the distinct DIRECT points and the extra starts it went on from).
     """
 
     x: np.ndarray
@@ -148,9 +148,9 @@ def polish_minimize(
         Finite-difference step (default :data:`FD_STEP`), forward, backward where the forward point would
         leave the box.
     extra_starts : numpy.ndarray, optional
-        ``(k, d)`` further starting points inside the box, polished after DIRECT's (for MBOA: the best
-        completed theta, from which the polish climbs the acquisition's hill next to the incumbent, where
-        DIRECT's grid has only coarse centres).
+        ``(k, d)`` further starting points (clipped into the box), polished after DIRECT's. The optimizer
+        gives the incumbent, the completed theta of the highest posterior mean: from there the polish climbs
+        the acquisition's hill next to the study's best policy, where DIRECT's grid has only coarse centres.
     avoid, avoid_distance : numpy.ndarray and float, optional
         ``(q, d)`` points (the completed thetas) near which no polished point is the result: a point within
         ``avoid_distance`` (max-norm) of one of them is evaluated but never returned (0: none avoided).
