@@ -55,6 +55,7 @@ import copy
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 
 import numpy as np
 
@@ -320,6 +321,13 @@ class DataVersion:
         """The posterior of eq. 12-13 at this data version's hyperparameters and beta, conditioned on
         (X, y, m); X starts with the completed thetas (their behaviour is reused)."""
         return condition(self.fit, self.behaviour, self.kernel, X, y, m)
+
+    @cached_property
+    def incumbent(self) -> np.ndarray:
+        """``(1, d)``: the completed theta of the highest posterior mean (eq. 12) on the completed trials, the
+        polish's extra start; once per data version."""
+        mean, _ = self.posterior.predict(self.X, self.m_observed)
+        return self.X[int(np.argmax(mean))][None]
 
     def copy(self) -> DataVersion:
         """The same data version with an independent memo (the rest is never modified)."""
@@ -748,7 +756,7 @@ class Optimizer:
                 result.points[free],
                 result.values[free],
                 polish_budget(self.spec),
-                extra_starts=self._incumbent(data) if POLISH_FROM_INCUMBENT else None,
+                extra_starts=data.incumbent if POLISH_FROM_INCUMBENT else None,
                 avoid=data.X,
                 avoid_distance=POLISH_AVOID_DISTANCE,
             )
@@ -921,12 +929,6 @@ class Optimizer:
         beta_fit = fit(m_own_start, y)  # eq. 16 against each episode's own first state
         around = fit(None, y - beta_fit.beta * m)  # eq. 15 at that beta
         return replace(around, beta=beta_fit.beta, beta_clipped=beta_fit.beta_clipped)
-
-    @staticmethod
-    def _incumbent(data: DataVersion) -> np.ndarray:
-        """``(1, d)``: the completed theta of the highest posterior mean (eq. 12), the polish's extra start."""
-        mean, _ = data.posterior.predict(data.X, data.m_observed)
-        return data.X[int(np.argmax(mean))][None]
 
     @staticmethod
     def _away_from(points: np.ndarray, running: np.ndarray, tolerance: float) -> np.ndarray:

@@ -168,7 +168,7 @@ def polish_minimize(
     budget = int(max_evaluations)
     if not np.isfinite(values).any():  # nothing to compare with: DIRECT's first point as DIRECT returns it
         return PolishResult(points[0].copy(), float(values[0]), False, 0, 0, 0)
-    direct_best = int(polish_starts(points, values, 1, 0.0, high - low)[0])  # the first best, as DIRECT's
+    direct_best = int(np.argmin(np.where(np.isfinite(values), values, np.inf)))  # the first best, as DIRECT's
     starts = polish_starts(points, values, n_starts, separation, high - low)
     start_points = [points[i] for i in starts.tolist()]
     if extra_starts is not None:
