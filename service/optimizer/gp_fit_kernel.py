@@ -9,9 +9,9 @@ was fixed cost: 5 restarts made 14 ms, half of a BOA ask. Here the whole fit, ev
   ``gp._objective`` computes them (the profiled constant and beta of ``gp.profiled_mean``, the same jitter
   rule when ``K + noise I`` is numerically not positive definite), from a Cholesky factor and the inverse
   formed from it, written as loops over the upper triangle;
-* :func:`minimize_from_starts`: a projected quasi-Newton method (BFGS on the variables off their bounds,
-  a projected line search for the weak Wolfe conditions, stopped by the same relative tolerance
-  on eq. 15 as L-BFGS-B's ``ftol``) from each start, and the best optimum.
+* :func:`minimize_from_starts`: quasi_newton.py's projected quasi-Newton method (BFGS on the variables off
+  their bounds, a projected line search for the weak Wolfe conditions, stopped by the same relative
+  tolerance on eq. 15 as L-BFGS-B's ``ftol``) from each start, and the best optimum.
 
 ``gp.fit_gp`` uses it for the ``se`` and ``se_ard`` kernels below that size; at and above it the numpy form
 (LAPACK's ``dpotrf`` and ``dpotri``, scipy's L-BFGS-B) is faster per evaluation and the default fit has one
@@ -26,12 +26,12 @@ import math
 import numba
 import numpy as np
 
+from mboa.service.optimizer.quasi_newton import projected_quasi_newton
+
 __all__ = ["negative_lml_and_grad", "minimize_from_starts"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
 _JITTER_START, _JITTER_MAX = 1e-10, 1e-3  # gp.JITTER_START, gp.JITTER_MAX
-_ARMIJO, _WOLFE = 1e-4, 0.9  # the sufficient decrease and curvature constants of the line search
-_LINE_SEARCH_STEPS = 30
 #: Sums may be reordered (and multiply-adds fused), so that the inner products vectorize; NaN and inf keep
 #: their meaning (no ``nnan`` or ``ninf``), which the positive-definiteness and finiteness tests rely on.
 _REORDER = {"reassoc", "contract"}
@@ -225,121 +225,22 @@ def negative_lml_and_grad(theta, D2, y, m, has_m, constant, grad):  # pragma: no
 def _minimize(
     x0, lo, hi, D2, y, m, has_m, constant, ftol, gtol, max_iterations
 ):  # pragma: no cover - compiled
-    """A projected quasi-Newton minimization of :func:`negative_lml_and_grad` inside [lo, hi] from x0:
+    """quasi_newton.projected_quasi_newton of :func:`negative_lml_and_grad` inside [lo, hi] from x0:
     (x, value, ok, evaluations). ok is False when the objective failed at the start."""
     P = x0.shape[0]
-    x = np.minimum(np.maximum(x0, lo), hi)
-    g = np.empty(P)
-    f, ok = negative_lml_and_grad(x, D2, y, m, has_m, constant, g)
-    evaluations = 1
-    if not ok or not math.isfinite(f):
-        return x, np.inf, False, evaluations
-    H = np.eye(P)
-    fresh = True  # H is the identity: no curvature measured yet
-    x_new = np.empty(P)
-    g_new = np.empty(P)
-    x_trial = np.empty(P)
-    g_trial = np.empty(P)
-    d = np.empty(P)
-    for _ in range(max_iterations):
-        # Free variables: not on a bound that the gradient pushes against (the projected gradient).
-        free = np.empty(P, dtype=np.bool_)
-        largest = 0.0
-        for i in range(P):
-            free[i] = not ((x[i] <= lo[i] and g[i] > 0.0) or (x[i] >= hi[i] and g[i] < 0.0))
-            if free[i]:
-                largest = max(largest, abs(g[i]))
-        if largest <= gtol:
-            break
-        accepted = False
-        for _attempt in range(2):
-            slope = 0.0
-            for i in range(P):
-                d[i] = 0.0
-                if free[i]:
-                    for j in range(P):
-                        if free[j]:
-                            d[i] -= H[i, j] * g[j]
-                    slope += d[i] * g[i]
-            if not slope < 0.0:  # not a descent direction: steepest descent
-                H = np.eye(P)
-                fresh = True
-                slope = 0.0
-                for i in range(P):
-                    d[i] = -g[i] if free[i] else 0.0
-                    slope += d[i] * g[i]
-            step = 1.0
-            if fresh:  # no curvature yet: a first step of unit length (as L-BFGS-B takes)
-                norm = 0.0
-                for i in range(P):
-                    norm += d[i] * d[i]
-                step = min(1.0, 1.0 / math.sqrt(norm))
-            # Weak Wolfe line search on the projected path (bisection between a step too long, where the
-            # Armijo condition fails, and one too short, where the slope is still steep; doubling while
-            # none is too long). The best point that meets the Armijo condition is kept.
-            short, long_ = 0.0, np.inf
-            best_f = np.inf
-            x_trial[:] = x
-            for _ in range(_LINE_SEARCH_STEPS):
-                decrease, curvature = 0.0, 0.0
-                moved = False
-                for i in range(P):
-                    value = min(max(x[i] + step * d[i], lo[i]), hi[i])
-                    moved = moved or value != x_trial[i]
-                    x_trial[i] = value
-                    decrease += g[i] * (x_trial[i] - x[i])
-                if not moved:  # the projection holds the point where the last step put it
-                    break
-                f_trial, ok = negative_lml_and_grad(x_trial, D2, y, m, has_m, constant, g_trial)
-                evaluations += 1
-                if not (ok and math.isfinite(f_trial) and f_trial <= f + _ARMIJO * decrease):
-                    long_ = step
-                else:
-                    if f_trial < best_f:
-                        best_f = f_trial
-                        x_new[:] = x_trial
-                        g_new[:] = g_trial
-                        accepted = True
-                    for i in range(P):
-                        curvature += g_trial[i] * (x_trial[i] - x[i])
-                    if curvature >= _WOLFE * decrease:  # the slope has flattened enough: done
-                        break
-                    short = step
-                step = 0.5 * (short + long_) if long_ < np.inf else 2.0 * step
-                if long_ < np.inf and long_ - short <= 1e-12 * long_:
-                    break
-            f_new = best_f
-            if accepted or fresh:
-                break
-            H = np.eye(P)  # the line search failed along the quasi-Newton direction: once more, steepest
-            fresh = True
-        if not accepted:
-            break
-        s = x_new - x
-        yk = g_new - g
-        sy = 0.0
-        yy = 0.0
-        for i in range(P):
-            sy += s[i] * yk[i]
-            yy += yk[i] * yk[i]
-        if sy > 1e-10 * math.sqrt(yy) * math.sqrt(np.sum(s * s)):
-            if fresh:  # the first curvature: H scaled to it (Nocedal and Wright, eq. 6.20)
-                H = np.eye(P) * (sy / yy)
-                fresh = False
-            # BFGS: H = (I - rho s y^T) H (I - rho y s^T) + rho s s^T
-            rho = 1.0 / sy
-            Hy = H @ yk
-            yHy = yk @ Hy
-            for i in range(P):
-                for j in range(P):
-                    H[i, j] += rho * ((1.0 + rho * yHy) * s[i] * s[j] - Hy[i] * s[j] - s[i] * Hy[j])
-        change = (f - f_new) / max(abs(f), abs(f_new), 1.0)
-        x[:] = x_new
-        g[:] = g_new
-        f = f_new
-        if change <= ftol:
-            break
-    return x, f, True, evaluations
+    x_eval = np.empty(P)
+    value = np.empty(1)
+    gradient = np.empty(P)
+    x = np.empty(P)
+    status = np.empty(2)
+    evaluations = 0
+    for _ in projected_quasi_newton(
+        x0, lo, hi, ftol, gtol, max_iterations, x_eval, value, gradient, x, status
+    ):
+        f, ok = negative_lml_and_grad(x_eval, D2, y, m, has_m, constant, gradient)
+        value[0] = f if ok else np.inf
+        evaluations += 1
+    return x, status[0], status[1] > 0.0, evaluations
 
 
 @numba.njit(cache=True, nogil=True)

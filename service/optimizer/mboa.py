@@ -20,12 +20,12 @@ Each ask runs the steps of Algorithm 2, each a function of its own module:
    parts: a *base search* of 90% of the budget on the completed trials' posterior (once per data version),
    then each ask's own search, which values the base search's rectangles under its own acquisition (with
    its running trials, step 6) and divides them further for the remaining 10% (DIRECT warm-started).
-   Then a local polish (``polish_minimize``, polish.py): L-BFGS-B from DIRECT's best 3 distinct points that
-   are not running thetas and from the incumbent (the completed theta of the highest posterior mean), on the
-   same acquisition, each gradient a forward difference evaluated as one batch, never returning a point
-   within POLISH_AVOID_DISTANCE of a completed theta; the polished point is the proposal where it is better
-   than every such DIRECT point by more than POLISH_MARGIN and not within RUNNING_SEPARATION of a running
-   theta (``acquisition.polish``, on by default).
+   Then a local polish (``polish_minimize``, polish.py): a projected quasi-Newton method (quasi_newton.py)
+   from DIRECT's best 3 distinct points that are not running thetas and from the incumbent (the completed
+   theta of the highest posterior mean), on the same acquisition, each gradient a forward difference evaluated
+   as one batch, never returning a point within POLISH_AVOID_DISTANCE of a completed theta; the polished point
+   is the proposal where it is better than every such DIRECT point by more than POLISH_MARGIN and not within
+   RUNNING_SEPARATION of a running theta (``acquisition.polish``, on by default).
 6. Running trials: every theta handed out and not yet told is conditioned on as a "kriging believer"
    pseudo-observation (its value set to the posterior mean), which shrinks the variance there, so parallel
    workers get different thetas; a suggestion is never equal to a running theta.
@@ -745,13 +745,17 @@ class Optimizer:
         polished = None
         free = self._away_from(result.points, running, SAME_THETA_TOLERANCE)
         if acquisition_spec.polish and free.any():
-            # The local polish (polish.py): L-BFGS-B from DIRECT's best distinct points that are not running
-            # thetas, on the same acquisition (its model means memoized). Its best point joins DIRECT's after
-            # them, so it is the proposal only where it is strictly better than every DIRECT point that may
-            # be proposed, and never within RUNNING_SEPARATION of a running theta (its finite differences
-            # would otherwise hand out a running policy again, a step of 1e-7 away).
+            # The local polish (polish.py): quasi-Newton from DIRECT's best distinct points that are not
+            # running thetas, on the same acquisition (its model means memoized; without them, in one compiled
+            # call). Its best point joins DIRECT's after them, so it is the proposal only where it is strictly
+            # better than every DIRECT point that may be proposed, and never within RUNNING_SEPARATION of a
+            # running theta (its finite differences would otherwise hand out a running policy again, a step of
+            # 1e-7 away).
+            compiled = isinstance(posterior, GPPosterior) and memo is None  # no m(theta) to roll out
             polished = polish_minimize(
-                minus_acquisition(posterior, counted=False),
+                acquisition_kernel.PosteriorAcquisition(posterior, best, log_form)
+                if compiled
+                else minus_acquisition(posterior, counted=False),
                 bounds,
                 result.points[free],
                 result.values[free],
