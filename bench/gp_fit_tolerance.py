@@ -45,7 +45,8 @@ def counted_fit(X: np.ndarray, y: np.ndarray, constant: bool, ftol: float) -> tu
         return objective(*args, **kwargs)
 
     saved = gp.LIKELIHOOD_FTOL, gp.COMPILED_FIT_MAX_N
-    gp.LIKELIHOOD_FTOL, gp._negative_lml_and_grad, gp.COMPILED_FIT_MAX_N = ftol, counting, 0  # L-BFGS-B's fit
+    gp.LIKELIHOOD_FTOL, gp._negative_lml_and_grad = ftol, counting
+    gp.COMPILED_FIT_MAX_N = dict.fromkeys(saved[1], 0)  # L-BFGS-B's fit
     try:
         started = time.perf_counter()
         fit = gp.fit_gp(X, y, None, restarts=gp_restarts(None, len(X)), rng=1, constant_mean=constant)

@@ -40,8 +40,8 @@ def test_the_compiled_objective_is_eq_15_and_its_gradient(case: int) -> None:
     """Random problems: both kernels, 1-63 trials in 1-6 dimensions, no prior mean or one (beta interior or
     clipped), the constant mean or not, hyperparameters anywhere in (and beyond) the fit's box."""
     rng = np.random.default_rng(case)
-    n, d = int(rng.integers(1, COMPILED_FIT_MAX_N)), int(rng.integers(1, 7))
     kernel = ("se", "se_ard")[case % 2]
+    n, d = int(rng.integers(1, COMPILED_FIT_MAX_N[kernel])), int(rng.integers(1, 7))
     X = rng.uniform(-1, 1, (n, d))
     y = np.sin(3 * X).sum(axis=1) + 0.1 * rng.standard_normal(n)
     m = [None, y + 0.3 * rng.standard_normal(n), -y][case % 3]
@@ -69,9 +69,10 @@ def test_the_compiled_objective_adds_the_same_jitter() -> None:
     # known to about 8e10 * 1e-16 relative in either form: 1e-5 leaves room for that, and is still far below
     # what a missing or different jitter changes (the value moves by a factor of about 10 per decade).
     assert compiled == pytest.approx(value, rel=1e-5)
-    # The noise's derivative is sn2 tr(W); those of the signal variance and the length scale are sums of
-    # W * K over a singular K, differences of terms of 1e10 that round differently in the two forms.
-    assert compiled_grad[-1] == pytest.approx(grad[-1], rel=1e-6)
+    # The noise's derivative is sn2 tr(W), tr(Ky^-1) known to the same 8e10 * 1e-16 relative (the two forms
+    # factor Ky in different triangles, rounding apart: 1.7e-6 here); those of the signal variance and the
+    # length scale are sums of W * K over a singular K, differences of terms of 1e10 that round differently.
+    assert compiled_grad[-1] == pytest.approx(grad[-1], rel=1e-5)
 
 
 def _scipy_fit(X, y, m, constant, kernel, starts, bounds) -> float:
@@ -111,9 +112,10 @@ def test_the_compiled_fit_finds_the_maxima_l_bfgs_b_finds(kernel: str) -> None:
     assert better >= worse, f"a worse maximum in {worse} problems, a better one in {better}"
 
 
-def test_fit_gp_runs_compiled_below_the_size_and_reports_eq_15(monkeypatch) -> None:
-    """Below COMPILED_FIT_MAX_N trials the fit is one call of the compiled kernel, at it L-BFGS-B; either
-    way GPFit's likelihood is eq. 15 at the fitted hyperparameters."""
+@pytest.mark.parametrize("kernel", ["se", "se_ard"])
+def test_fit_gp_runs_compiled_below_the_size_and_reports_eq_15(monkeypatch, kernel) -> None:
+    """Below the kernel's COMPILED_FIT_MAX_N trials the fit is one call of the compiled kernel, at it
+    L-BFGS-B; either way GPFit's likelihood is eq. 15 at the fitted hyperparameters."""
     calls = []
     kernel_fit = gp_fit_kernel.minimize_from_starts
 
@@ -123,11 +125,12 @@ def test_fit_gp_runs_compiled_below_the_size_and_reports_eq_15(monkeypatch) -> N
 
     monkeypatch.setattr(gp_fit_kernel, "minimize_from_starts", counting)
     rng = np.random.default_rng(3)
-    for n in (COMPILED_FIT_MAX_N - 1, COMPILED_FIT_MAX_N):
+    size = COMPILED_FIT_MAX_N[kernel]
+    for n in (size - 1, size):
         X = rng.uniform(-1, 1, (n, 3))
         y = np.cos(2 * X).sum(axis=1)
-        fit = fit_gp(X, y, None, restarts=2, rng=0)
+        fit = fit_gp(X, y, None, kernel=kernel, restarts=2, rng=0)
         assert fit.log_marginal_likelihood == pytest.approx(
             log_marginal_likelihood(X, y, None, fit.hyperparameters, 0.0), rel=1e-9
         )
-    assert calls == [COMPILED_FIT_MAX_N - 1], calls
+    assert calls == [size - 1], calls

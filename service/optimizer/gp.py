@@ -81,10 +81,13 @@ JITTER_MAX: float = 1e-3
 #: docs/results/gp_fit_tolerance.md (25-400 trials) it saved 6-29 % of the evaluations, and eq. 15 at the
 #: fitted hyperparameters moved by at most 6.9e-8 nats.
 LIKELIHOOD_FTOL: float = 1e-10
-#: Fits of fewer trials run compiled (gp_fit_kernel.py), at and above it by scipy's L-BFGS-B: at 100 trials
-#: one evaluation costs about the same either way (LAPACK's factorizations are then faster than the compiled
-#: loops), and the default fit from there on has one start.
-COMPILED_FIT_MAX_N: int = 64
+#: Fits of fewer trials than this, per kernel, run compiled (gp_fit_kernel.py), at and above it by scipy's
+#: L-BFGS-B. Both factor with LAPACK; compiled, an evaluation has no Python around it, but the compiled
+#: quasi-Newton method needs more evaluations than L-BFGS-B. One-start fits on Branin, Hartmann-6 and Levy-8
+#: (2 sets of points each): with ``se`` the compiled fit took 1/1.4-1/1.7 of the time at 100 trials and
+#: 0.7-1.1x at 200; with ``se_ard`` 1/1.3-1/2.1 at 64 but 0.5-1.7x at 100 and slower at 200 (more
+#: evaluations with more length scales).
+COMPILED_FIT_MAX_N: dict[str, int] = {"se": 150, "se_ard": 64}
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
 
@@ -639,7 +642,7 @@ def fit_gp(
     starts += list(gen.uniform(bounds[:, 0], bounds[:, 1], size=(restarts - 1, bounds.shape[0])))
 
     terms = _PairTerms(X, kernel)
-    if n < COMPILED_FIT_MAX_N:  # every start in one compiled call (gp_fit_kernel.py)
+    if n < COMPILED_FIT_MAX_N[kernel]:  # every start in one compiled call (gp_fit_kernel.py)
         best_theta = _compiled_best_of_starts(terms, y, m, constant_mean, starts, bounds)
     else:
         best_theta = best_of_starts(_negative_lml_and_grad, (terms, y, m, constant_mean), starts, bounds)

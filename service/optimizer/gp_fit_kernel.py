@@ -1,22 +1,24 @@
 """The marginal-likelihood fit of ``gp.fit_gp`` as one compiled call (numba), for the sizes where its cost was
 Python's and not arithmetic's.
 
-Below ``gp.COMPILED_FIT_MAX_N`` trials a fit of eq. 15 is a few hundred evaluations of matrices of at most
-a hundred rows, and each evaluation (about 40 us at 25 trials) plus scipy's L-BFGS-B around it (about 50 us)
-was fixed cost: 5 restarts made 14 ms, half of a BOA ask. Here the whole fit, every start, is one loop:
+Below ``gp.COMPILED_FIT_MAX_N`` trials (per kernel) a fit of eq. 15 is a few dozen to a few hundred
+evaluations of matrices of at most 150 rows, and around each evaluation numpy's calls and scipy's L-BFGS-B
+were fixed cost (at 25 trials about 40 us and 50 us of each evaluation: 5 restarts made 14 ms, half of a
+BOA ask; at 100 trials scipy's part alone was 120-160 us). Here the whole fit, every start, is one loop:
 
 * :func:`negative_lml_and_grad`: eq. 15 and its gradient in the log hyperparameters exactly as
   ``gp._objective`` computes them (the profiled constant and beta of ``gp.profiled_mean``, the same jitter
-  rule when ``K + noise I`` is numerically not positive definite), from a Cholesky factor and the inverse
-  formed from it, written as loops over the upper triangle;
+  rule when ``K + noise I`` is numerically not positive definite): the kernel matrix over one triangle (one
+  exp per pair), the Cholesky factor and the inverse from it by LAPACK's ``dpotrf`` and ``dpotri`` (the
+  numpy form's routines, called by name), the sums as loops over the triangle;
 * :func:`minimize_from_starts`: quasi_newton.py's projected quasi-Newton method (BFGS on the variables off
   their bounds, a projected line search for the weak Wolfe conditions, stopped by the same relative
   tolerance on eq. 15 as L-BFGS-B's ``ftol``) from each start, and the best optimum.
 
 ``gp.fit_gp`` uses it for the ``se`` and ``se_ard`` kernels below that size; at and above it the numpy form
-(LAPACK's ``dpotrf`` and ``dpotri``, scipy's L-BFGS-B) is faster per evaluation and the default fit has one
-start. tests/test_gp.py checks the objective against the numpy form (to 1e-9) and the fits against L-BFGS-B
-from the same starts. Pure computation on arrays; compiled on first use and cached on disk.
+with scipy's L-BFGS-B, which needs fewer evaluations, is as fast or faster, and the default fit has one
+start. tests/test_gp_fit_kernel.py checks the objective against the numpy form (to 1e-9) and the fits
+against L-BFGS-B from the same starts. Pure computation on arrays; compiled on first use and cached on disk.
 """
 
 from __future__ import annotations
@@ -25,6 +27,9 @@ import math
 
 import numba
 import numpy as np
+from llvmlite import binding as _llvm
+from numba import types as _types
+from numba.extending import get_cython_function_address
 
 from mboa.service.optimizer.quasi_newton import projected_quasi_newton
 
@@ -36,27 +41,36 @@ _JITTER_START, _JITTER_MAX = 1e-10, 1e-3  # gp.JITTER_START, gp.JITTER_MAX
 #: their meaning (no ``nnan`` or ``ninf``), which the positive-definiteness and finiteness tests rely on.
 _REORDER = {"reassoc", "contract"}
 
+# LAPACK's dpotrf (the Cholesky factor) and dpotri (the inverse from it), scipy's own (the BLAS the numpy
+# path uses), called by name: the compiled code refers to the symbols, registered here in every process
+# before it is loaded, so it is cached like the rest (a function pointer would not be).
+for _name in ("dpotrf", "dpotri"):
+    _llvm.add_symbol(f"mboa_{_name}", get_cython_function_address("scipy.linalg.cython_lapack", _name))
+_FORTRAN_SIGNATURE = _types.void(*[_types.voidptr] * 5)  # (uplo, n, a, lda, info), every argument by address
+_dpotrf = _types.ExternalFunction("mboa_dpotrf", _FORTRAN_SIGNATURE)
+_dpotri = _types.ExternalFunction("mboa_dpotri", _FORTRAN_SIGNATURE)
+_UPPER = ord("U")  # Fortran's upper triangle of a C-ordered matrix is its lower one
 
-@numba.njit(cache=True, nogil=True, fastmath=_REORDER)
-def _cholesky(A, L):  # pragma: no cover - compiled
-    """Lower Cholesky factor of the symmetric A into L; False when a pivot is not positive."""
-    n = A.shape[0]
-    for j in range(n):
-        s = A[j, j]
-        for k in range(j):
-            s -= L[j, k] * L[j, k]
-        if not s > 0.0:
-            return False
-        d = math.sqrt(s)
-        L[j, j] = d
-        for i in range(j + 1, n):
-            t = A[i, j]
-            for k in range(j):
-                t -= L[i, k] * L[j, k]
-            L[i, j] = t / d
-        for i in range(j):
-            L[i, j] = 0.0
-    return True
+
+@numba.njit(cache=True, nogil=True)
+def _lapack(routine, A, info):  # pragma: no cover - compiled
+    """dpotrf or dpotri on the symmetric C-ordered A in place, on its lower triangle (Fortran's upper); the
+    strict upper triangle is left as it was. info[0] is LAPACK's info."""
+    uplo = np.array([_UPPER], dtype=np.uint8)
+    n = np.array([A.shape[0]], dtype=np.int32)
+    if routine == 0:
+        _dpotrf(uplo.ctypes, n.ctypes, A.ctypes, n.ctypes, info.ctypes)
+    else:
+        _dpotri(uplo.ctypes, n.ctypes, A.ctypes, n.ctypes, info.ctypes)
+
+
+@numba.njit(cache=True, nogil=True)
+def _cholesky(A, L, info):  # pragma: no cover - compiled
+    """Lower Cholesky factor of the symmetric A into L's lower triangle (LAPACK dpotrf; above it L holds A);
+    False when A is numerically not positive definite."""
+    L[:] = A
+    _lapack(0, L, info)
+    return info[0] == 0
 
 
 @numba.njit(cache=True, nogil=True, fastmath=_REORDER)
@@ -158,7 +172,8 @@ def negative_lml_and_grad(theta, D2, y, m, has_m, constant, grad):  # pragma: no
             Ky[j, i] = v
         Ky[i, i] += sn2  # K + noise I
     L = np.empty((n, n))
-    if not _cholesky(Ky, L):
+    info = np.zeros(1, dtype=np.int32)
+    if not _cholesky(Ky, L, info):
         scale = 0.0
         for i in range(n):
             scale += Ky[i, i]
@@ -170,7 +185,7 @@ def negative_lml_and_grad(theta, D2, y, m, has_m, constant, grad):  # pragma: no
         while jitter <= _JITTER_MAX * scale:
             for i in range(n):
                 Ky[i, i] += jitter
-            factored = _cholesky(Ky, L)
+            factored = _cholesky(Ky, L, info)
             for i in range(n):
                 Ky[i, i] -= jitter
             if factored:
@@ -189,24 +204,16 @@ def negative_lml_and_grad(theta, D2, y, m, has_m, constant, grad):  # pragma: no
         quad += r[i] * alpha[i]
         log_det += math.log(L[i, i])
     lml = -0.5 * quad - log_det - 0.5 * n * _LOG_2PI  # eq. 15
-    # Ky^-1 = L^-T L^-1 = U U^T with U = (L^-1)^T upper triangular, its rows by forward substitution.
-    U = np.zeros((n, n))
-    for j in range(n):
-        U[j, j] = 1.0 / L[j, j]
-        for i in range(j + 1, n):
-            t = 0.0
-            for k in range(j, i):
-                t -= L[i, k] * U[j, k]
-            U[j, i] = t / L[i, i]
-    # d lml / d theta = 1/2 sum(W * dKy/dtheta), W = alpha alpha^T - Ky^-1 (gp._objective; envelope theorem).
+    _lapack(1, L, info)  # Ky^-1 from the factor (dpotri), over L's lower triangle
+    if info[0] != 0:
+        return np.inf, False
+    # d lml / d theta = 1/2 sum(W * dKy/dtheta), W = alpha alpha^T - Ky^-1 (gp._objective; envelope theorem),
+    # summed over the lower triangle, the strict part twice.
     sum_wk, trace_w = 0.0, 0.0
     sum_wkd = np.zeros(p)
     for i in range(n):
-        for j in range(i, n):
-            kinv = 0.0
-            for k in range(j, n):
-                kinv += U[i, k] * U[j, k]
-            w = alpha[i] * alpha[j] - kinv
+        for j in range(i + 1):
+            w = alpha[i] * alpha[j] - L[i, j]
             weight = 1.0 if i == j else 2.0
             wk = weight * w * Kf[i, j]
             sum_wk += wk
