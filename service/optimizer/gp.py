@@ -88,6 +88,10 @@ LIKELIHOOD_FTOL: float = 1e-10
 #: 0.7-1.1x at 200; with ``se_ard`` 1/1.3-1/2.1 at 64 but 0.5-1.7x at 100 and slower at 200 (more
 #: evaluations with more length scales).
 COMPILED_FIT_MAX_N: dict[str, int] = {"se": 150, "se_ard": 64}
+#: The same limit for fits with a prior mean (MBOA's beta of eq. 16, profiled): there the compiled method's
+#: evaluations grew most (the clip of beta makes eq. 15 kinked), and at 100 trials of a cart-pole MBOA
+#: study the GP fit took 0.054 s compiled against 0.018 s by L-BFGS-B (docs/results/ask_latency.md's split).
+COMPILED_PRIOR_MEAN_FIT_MAX_N: int = 64
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
 
@@ -642,7 +646,12 @@ def fit_gp(
     starts += list(gen.uniform(bounds[:, 0], bounds[:, 1], size=(restarts - 1, bounds.shape[0])))
 
     terms = _PairTerms(X, kernel)
-    if n < COMPILED_FIT_MAX_N[kernel]:  # every start in one compiled call (gp_fit_kernel.py)
+    limit = (
+        COMPILED_FIT_MAX_N[kernel]
+        if m is None
+        else min(COMPILED_FIT_MAX_N[kernel], COMPILED_PRIOR_MEAN_FIT_MAX_N)
+    )
+    if n < limit:  # every start in one compiled call (gp_fit_kernel.py)
         best_theta = _compiled_best_of_starts(terms, y, m, constant_mean, starts, bounds)
     else:
         best_theta = best_of_starts(_negative_lml_and_grad, (terms, y, m, constant_mean), starts, bounds)
