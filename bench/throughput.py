@@ -4,9 +4,11 @@
 A real ``mboa serve`` (defaults: compute processes one per ask thread plus one for the background
 suggestion, prefetch on) on a temporary SQLite file. Each study is the cart-pole preset (MBOA, horizon
 1000), first filled with ``--warm`` episodes by one worker (not timed), so that every timed ask is
-answered by expected improvement under the learned model. Then, timed, the workers (threads of this
-process, each with its own HTTP client) loop ask, run the episode (the cart-pole simulator), tell, until
-each study has ``--tells`` more completed trials. Every setting starts from the same number of trials per
+answered by expected improvement under the learned model. Then, timed, the workers (processes, as
+``mboa worker`` runs them, each with its own HTTP client) loop ask, run the episode (the cart-pole
+simulator), tell, until each study has ``--tells`` more completed trials. (Worker threads of one process
+would share its GIL: a balancing episode is 1000 steps of the simulator in Python, and 8 such threads
+measured the benchmark's own interpreter, not the server.) Every setting starts from the same number of trials per
 study, so the asks of all settings are of the same sizes.
 
     python -m mboa.bench.throughput [--tells 24] [--warm 10] [--repeats 2] [--write docs/results/throughput.md]
@@ -15,12 +17,12 @@ study, so the asks of all settings are of the same sizes.
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import os
 import platform
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 
 import numpy as np
@@ -51,10 +53,29 @@ def _episode(spec, study, rng) -> None:
     study.tell(trial, ret, trajectory)
 
 
+def _worker(url: str, spec, w: int, seed: int, remaining, lock, ready, go) -> None:
+    """One worker process: ask, run the episode, tell, while its study has trials left to take."""
+    own = Client(url)
+    study, rng = own.get_study(spec.name), np.random.default_rng([seed, 100 + w])
+    ready.release()
+    go.wait()
+    while True:
+        with lock:
+            if remaining.value <= 0:
+                break
+            remaining.value -= 1
+        _episode(spec, study, rng)
+    own.close()
+
+
 def run(n_studies: int, n_workers: int, tells: int, warm: int, seed: int) -> tuple[float, int]:
-    """(seconds, tells) for ``tells`` more completed trials in each of ``n_studies`` studies."""
+    """(seconds, tells) for ``tells`` more completed trials in each of ``n_studies`` studies, by ``n_workers``
+    worker processes (as ``mboa worker`` runs them: each its own interpreter, so their simulators do not
+    share one GIL), timed from the moment every worker has connected."""
+    context = multiprocessing.get_context("spawn")
     with tempfile.TemporaryDirectory(prefix="mboa-bench-") as tmp:
         server, url = _serve(tmp)
+        workers = []
         try:
             client = Client(url)
             specs = [preset(name=f"t{k}", seed=seed + k) for k in range(n_studies)]
@@ -63,29 +84,29 @@ def run(n_studies: int, n_workers: int, tells: int, warm: int, seed: int) -> tup
                 for _ in range(warm):
                     _episode(spec, study, rng)
             client.close()
-            remaining = {spec.name: tells for spec in specs}
-            lock = threading.Lock()
-
-            def worker(w: int) -> None:
-                spec = specs[w % n_studies]
-                own = Client(url)
-                study, rng = own.get_study(spec.name), np.random.default_rng([seed, 100 + w])
-                while True:
-                    with lock:
-                        if remaining[spec.name] <= 0:
-                            break
-                        remaining[spec.name] -= 1
-                    _episode(spec, study, rng)
-                own.close()
-
-            threads = [threading.Thread(target=worker, args=(w,)) for w in range(n_workers)]
+            remaining = [context.Value("i", tells) for _ in specs]
+            locks = [context.Lock() for _ in specs]
+            ready, go = context.Semaphore(0), context.Event()
+            for w in range(n_workers):
+                k = w % n_studies
+                args = (url, specs[k], w, seed, remaining[k], locks[k], ready, go)
+                workers.append(context.Process(target=_worker, args=args, daemon=True))
+                workers[-1].start()
+            for _ in workers:
+                ready.acquire()
             started = time.perf_counter()
-            for thread in threads:
-                thread.start()
-            for thread in threads:
-                thread.join()
-            return time.perf_counter() - started, tells * n_studies
+            go.set()
+            for process in workers:
+                process.join()
+            seconds = time.perf_counter() - started
+            failed = [p.exitcode for p in workers if p.exitcode != 0]
+            if failed:
+                raise RuntimeError(f"worker processes failed: exit codes {failed}")
+            return seconds, tells * n_studies
         finally:
+            for process in workers:
+                if process.is_alive():
+                    process.kill()
             server.terminate()
             server.wait(timeout=60)
 
@@ -126,9 +147,9 @@ def main(argv: list[str] | None = None) -> int:
     table = "\n".join(lines)
     context = (
         f"Cart-pole preset (MBOA, horizon 1000), {args.warm} trials per study before timing, then {args.tells} "
-        "completed trials per study timed; workers are threads of the benchmark process with their own HTTP "
-        "clients, running the cart-pole simulator; a real `mboa serve` (default compute processes, prefetch on) "
-        "over loopback, BLAS pinned to one thread.\n"
+        "completed trials per study timed; workers are processes (spawned, each with its own HTTP client, "
+        "timed once all have connected), running the cart-pole simulator; a real `mboa serve` (default compute "
+        "processes, prefetch on) over loopback, BLAS pinned to one thread.\n"
         f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; load average "
         f"before {load_before[0]:.2f}, after {os.getloadavg()[0]:.2f}; wall time {time.perf_counter() - started:.0f} s."
     )
