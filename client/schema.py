@@ -515,7 +515,8 @@ class GPSpec(_Strict):
 
 class AcquisitionSpec(_Strict):
     """Expected improvement (eq. 5-6), in log form by default, maximized by DIRECT over [-1, 1]^d, then
-    polished locally by L-BFGS-B (service/optimizer/polish.py) unless ``polish`` is false."""
+    polished locally by a projected quasi-Newton method (service/optimizer/polish.py) unless ``polish`` is
+    false."""
 
     kind: Literal["log_ei", "ei"] = Field(
         default="log_ei",
@@ -542,7 +543,8 @@ class AcquisitionSpec(_Strict):
     )
     polish: bool = Field(
         default=True,
-        description="after DIRECT, polish the acquisition by L-BFGS-B from DIRECT's best 3 distinct points "
+        description="after DIRECT, polish the acquisition by a projected quasi-Newton method (BFGS inside the "
+        "box) from DIRECT's best 3 distinct points "
         "and from the completed theta of the highest posterior mean, inside [-1, 1]^d; the proposal is the "
         "polished point only where it is strictly better, and never within 1e-3 (max-norm) of a completed "
         "theta",

@@ -93,9 +93,9 @@ RUNNING_SEPARATION = 1e-6
 POLISH_MARGIN = 1e-9
 # The polish also starts from the incumbent, the completed theta of the highest posterior mean (eq. 12), as
 # well as from DIRECT's best points: next to the incumbent the acquisition's hill is where a study refines its
-# best policy, and DIRECT's grid has only coarse centres there. BOA's median simple regret after 60 trials
-# over 20 seeds went from 4.7e-3 to 1.2e-3 on Hartmann-6 and from 4.9e-4 to 3.1e-4 on Branin, after 80
-# trials from 1.26 to 1.10 on Levy-8 (docs/results/polish_incumbent.md).
+# best policy, and DIRECT's grid has only coarse centres there. With the L-BFGS-B polish of then, BOA's median
+# simple regret after 60 trials over 20 seeds went from 4.7e-3 to 1.2e-3 on Hartmann-6 and from 4.9e-4 to
+# 3.1e-4 on Branin, after 80 trials from 1.26 to 1.10 on Levy-8 (docs/results/polish_incumbent.md).
 POLISH_FROM_INCUMBENT = True
 # No polished point within this distance (max-norm) of a completed theta is proposed: it is that policy
 # again. Without it the start from the incumbent climbs to points 1e-7-1e-4 from it, and each such trial
