@@ -3,9 +3,9 @@ value and gradient (reverse communication).
 
 Two parts of an ask minimize a smooth function of a few variables inside a box: the GP fit (minus eq. 15 in
 the log hyperparameters, gp_fit_kernel.py) and the local polish of the acquisition (minus log EI of eq. 5-6
-in theta, polish.py). Both objectives are compiled, and a compiled function cannot be handed to another
-one as an argument without losing numba's on-disk cache; so the method is written once here as a
-generator, and each objective drives it:
+in theta, polish.py). Their objectives are compiled (but MBOA's polish objective, which runs model
+rollouts), and a compiled function cannot be handed to another one as an argument without losing numba's
+on-disk cache; so the method is written once here as a generator, and each objective drives it:
 
 .. code-block:: python
 
@@ -24,8 +24,9 @@ projected line search for the weak Wolfe conditions (bisection between a step to
 condition fails, and one too short, where the slope is still steep; doubling while none is too long),
 steepest descent where the quasi-Newton direction is not one of descent, the first curvature scaling the
 identity (Nocedal and Wright, eq. 6.20), and a stop at a projected gradient below ``gtol`` or a relative
-decrease below ``ftol`` (L-BFGS-B's ``pgtol`` and ``factr * eps``). Called from Python it is an ordinary
-generator; called from a compiled function it is compiled into it.
+decrease below ``ftol`` (L-BFGS-B's ``pgtol`` and ``factr * eps``). Called from a compiled function it is
+compiled into it (each caller is cached); called from Python it is an ordinary generator, compiled in that
+process (polish_kernel.polish_batches_from_python is the cached one Python callers use).
 """
 
 from __future__ import annotations
