@@ -53,15 +53,12 @@ _UPPER = ord("U")  # Fortran's upper triangle of a C-ordered matrix is its lower
 
 
 @numba.njit(cache=True, nogil=True)
-def _lapack(routine, A, info):  # pragma: no cover - compiled
-    """dpotrf or dpotri on the symmetric C-ordered A in place, on its lower triangle (Fortran's upper); the
-    strict upper triangle is left as it was. info[0] is LAPACK's info."""
+def _inverse_from_factor(L, info):  # pragma: no cover - compiled
+    """Ky^-1 over L's lower triangle, from the factor there (LAPACK dpotri, in place; the strict upper
+    triangle is left as it was). info[0] is LAPACK's info."""
     uplo = np.array([_UPPER], dtype=np.uint8)
-    n = np.array([A.shape[0]], dtype=np.int32)
-    if routine == 0:
-        _dpotrf(uplo.ctypes, n.ctypes, A.ctypes, n.ctypes, info.ctypes)
-    else:
-        _dpotri(uplo.ctypes, n.ctypes, A.ctypes, n.ctypes, info.ctypes)
+    n = np.array([L.shape[0]], dtype=np.int32)
+    _dpotri(uplo.ctypes, n.ctypes, L.ctypes, n.ctypes, info.ctypes)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -69,7 +66,9 @@ def _cholesky(A, L, info):  # pragma: no cover - compiled
     """Lower Cholesky factor of the symmetric A into L's lower triangle (LAPACK dpotrf; above it L holds A);
     False when A is numerically not positive definite."""
     L[:] = A
-    _lapack(0, L, info)
+    uplo = np.array([_UPPER], dtype=np.uint8)
+    n = np.array([A.shape[0]], dtype=np.int32)
+    _dpotrf(uplo.ctypes, n.ctypes, L.ctypes, n.ctypes, info.ctypes)
     return info[0] == 0
 
 
@@ -204,7 +203,7 @@ def negative_lml_and_grad(theta, D2, y, m, has_m, constant, grad):  # pragma: no
         quad += r[i] * alpha[i]
         log_det += math.log(L[i, i])
     lml = -0.5 * quad - log_det - 0.5 * n * _LOG_2PI  # eq. 15
-    _lapack(1, L, info)  # Ky^-1 from the factor (dpotri), over L's lower triangle
+    _inverse_from_factor(L, info)  # Ky^-1 (dpotri), over L's lower triangle
     if info[0] != 0:
         return np.inf, False
     # d lml / d theta = 1/2 sum(W * dKy/dtheta), W = alpha alpha^T - Ky^-1 (gp._objective; envelope theorem),
