@@ -15,8 +15,15 @@ Three parts, each selectable with ``--part``:
   alone keeps a cache between asks (the kernel parameters of the previous fit start the next fit): the
   ``optuna-warm`` rows time the same ask with that cache filled by an untimed ask at n - 1 points (that
   trial is then failed, so it is not data), which is Optuna's steady state in a sequential study.
-- ``regret``: simple regret (best value found so far minus the true minimum) per trial, 10 seeds, 60 trials
-  on Branin and Hartmann-6 and 80 on Levy-8, each method with its own default initial design.
+- ``regret``: simple regret (best value found so far minus the true minimum) per trial, 10 seeds (``--seeds``),
+  60 trials, each method with its own default initial design, on the suite of ``bench/functions.py``: its
+  development half (Branin, Hartmann-6, Levy-8, Styblinski-Tang-4, Rosenbrock-4), held-out half (Ackley-5
+  on [-10, 30]^5, Michalewicz-5, Hartmann-3, Shekel-10, Dixon-Price-10) and transform half (Hartmann-6
+  plus 3.32237, minus 10, times 100 and times 0.01, regrets in plain Hartmann-6's units), ``--half`` or
+  ``--functions`` choosing. Per function: median and mean regret and the seeds above the function's
+  threshold (the regret of the best of about 1000 random points) at trials 20, 40 and 60; per half a
+  summary at trial 60 and the verdict, BOA against Optuna. ``--reuse DIR`` takes the runs already in
+  DIR's per-trial CSVs (e.g. the peers', run once) and runs only the others.
 - ``tasks``: MBOA on the cart-pole and mountain-car presets (in-process, as ``bench/task_returns.py``)
   against BOA and the peers treating the episode return as a black box of theta in [-1, 1]^d, with the
   same episode runner and the same episode random numbers per seed.
@@ -28,6 +35,9 @@ The peers live in the ``bench`` extra (``pip install -e '.[bench]'``, PyTorch in
 inside the functions that use them, so the test functions here and ``--help`` need none of them.
 
     python -m mboa.bench.peers [--part latency|regret|tasks|all] [--seeds 10] [--write docs/results/peers.md]
+    # the peers once, then this project's methods with the peers' runs reused:
+    python -m mboa.bench.peers --part regret --methods optuna,skopt --seeds 20 --write peers_suite_peers.md
+    python -m mboa.bench.peers --part regret --seeds 20 --reuse peers_suite_peers --write peers_suite.md
 """
 
 from __future__ import annotations
@@ -45,13 +55,26 @@ import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 import warnings  # noqa: E402
-from collections.abc import Callable  # noqa: E402
-from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+# The test functions live in bench/functions.py; their names stay importable from here (tests and other
+# benchmarks import them from mboa.bench.peers).
+from mboa.bench.functions import (  # noqa: E402, F401
+    HALVES,
+    LATENCY_FUNCTIONS,
+    PROBLEMS,
+    SUITE,
+    Problem,
+    branin,
+    from_domain,
+    hartmann6,
+    levy,
+    problems_of_half,
+    to_domain,
+)
 from mboa.bench.results import print_above  # noqa: E402
 
 SIZES = (25, 50, 100, 200, 400)
@@ -62,18 +85,22 @@ LATENCY_METHODS = ("boa", "optuna", "optuna-warm", "skopt")
 TASK_METHODS = ("mboa", "mboa-constant", "boa", "boa-constant", "optuna", "skopt")
 CONSTANT = "-constant"  # the suffix of a method run with gp.mean "constant"
 ARD = "-se_ard"  # the suffix (before CONSTANT) of a method run with gp.kernel "se_ard"
-REGRET_AT = (10, 20, 30, 40, 50, 60)
+REGRET_AT = (20, 40, 60)  # the regret tables' trials; the summary and the verdict are at the last
 
 
 NOTES = """## Setup
 
-- Test functions, minimized by the peers on the function's own box; this project's BOA maximizes -f of
-  the affine image of its theta in [-1, 1]^d: Branin on [-5, 10] x [0, 15] (minimum 0.397887 at three
-  points), Hartmann-6 on [0, 1]^6 (minimum -3.32237), and Levy-8 on [-10, 10]^8 (minimum 0 at
-  x = (1, ..., 1), 0.1 in each coordinate of [-1, 1]^8). Levy is a standard test function (the Virtual
-  Library of Simulation Experiments, BoTorch's test problems), smooth with a global bowl under many local
-  minima, its minimizer is neither the box's center nor a corner (Ackley's is the center of its symmetric
-  box, where a DIRECT search starts) and its range is moderate (Rosenbrock's spans 0 to about 1e6).
+- Test functions (`bench/functions.py`, the definitions of the Virtual Library of Simulation Experiments,
+  Surjanovic & Bingham), minimized by the peers on the function's own box; this project's BOA maximizes
+  -f of the affine image of its theta in [-1, 1]^d. Latency: Branin on [-5, 10] x [0, 15] (minimum
+  0.397887 at three points), Hartmann-6 on [0, 1]^6 (minimum -3.32237), and Levy-8 on [-10, 10]^8
+  (minimum 0 at x = (1, ..., 1), 0.1 in each coordinate of [-1, 1]^8). Regret: the suite, in three halves.
+  Development (what the defaults were tuned on): those three, Styblinski-Tang-4 on [-5, 5]^4 and
+  Rosenbrock-4 on [-5, 10]^4. Held-out: Ackley-5 on the asymmetric box [-10, 30]^5 (so its minimizer, the
+  origin, is not the box's center, where a DIRECT search starts), Michalewicz-5 (m = 10) on [0, pi]^5,
+  Hartmann-3 on [0, 1]^3, Shekel-10 on [0, 10]^4 and Dixon-Price-10 on [-10, 10]^10. Transform:
+  Hartmann-6 plus 3.32237, minus 10, times 100 and times 0.01, regrets divided by the scale, so a method
+  whose search does not depend on the value's units gives plain Hartmann-6's rows there.
 - This project's BOA: every StudySpec default (the isotropic `se` kernel fitted by marginal likelihood with
   5 restarts, log EI maximized by DIRECT with budget 400 and the optimizer's default acquisition polish,
   one random initial theta).
@@ -88,101 +115,6 @@ NOTES = """## Setup
 - The peers come from the `bench` extra, installed in a venv of their own:
   `python3.11 -m venv /work/peers-venv && /work/peers-venv/bin/pip install -e '.[bench]'` (PyTorch from
   the package registry with its CUDA libraries: the venv is about 5.8 GB)."""
-
-
-# -- test functions (minimization form, vectorized over the last axis) ------------------------------------
-def branin(x: np.ndarray) -> np.ndarray:
-    """Branin-Hoo on [-5, 10] x [0, 15]; minimum 0.397887 at (-pi, 12.275), (pi, 2.275), (9.42478, 2.475)."""
-    x = np.asarray(x, dtype=float)
-    x1, x2 = x[..., 0], x[..., 1]
-    b, c, t = 5.1 / (4 * np.pi**2), 5 / np.pi, 1 / (8 * np.pi)
-    return (x2 - b * x1**2 + c * x1 - 6) ** 2 + 10 * (1 - t) * np.cos(x1) + 10
-
-
-_H6_ALPHA = np.array([1.0, 1.2, 3.0, 3.2])
-_H6_A = np.array(
-    [
-        [10, 3, 17, 3.5, 1.7, 8],
-        [0.05, 10, 17, 0.1, 8, 14],
-        [3, 3.5, 1.7, 10, 17, 8],
-        [17, 8, 0.05, 10, 0.1, 14],
-    ]
-)
-_H6_P = 1e-4 * np.array(
-    [
-        [1312, 1696, 5569, 124, 8283, 5886],
-        [2329, 4135, 8307, 3736, 1004, 9991],
-        [2348, 1451, 3522, 2883, 3047, 6650],
-        [4047, 8828, 8732, 5743, 1091, 381],
-    ]
-)
-
-
-def hartmann6(x: np.ndarray) -> np.ndarray:
-    """Hartmann-6 on [0, 1]^6; minimum -3.32237 at (0.20169, 0.150011, 0.476874, 0.275332, 0.311652, 0.6573)."""
-    x = np.asarray(x, dtype=float)
-    inner = np.sum(_H6_A * (x[..., None, :] - _H6_P) ** 2, axis=-1)
-    return -np.sum(_H6_ALPHA * np.exp(-inner), axis=-1)
-
-
-def levy(x: np.ndarray) -> np.ndarray:
-    """Levy in any dimension on [-10, 10]^d; minimum 0 at (1, ..., 1)."""
-    w = 1 + (np.asarray(x, dtype=float) - 1) / 4
-    first = np.sin(np.pi * w[..., 0]) ** 2
-    middle = np.sum((w[..., :-1] - 1) ** 2 * (1 + 10 * np.sin(np.pi * w[..., :-1] + 1) ** 2), axis=-1)
-    last = (w[..., -1] - 1) ** 2 * (1 + np.sin(2 * np.pi * w[..., -1]) ** 2)
-    return first + middle + last
-
-
-@dataclass(frozen=True)
-class Problem:
-    name: str
-    function: Callable[[np.ndarray], np.ndarray]
-    lower: np.ndarray
-    upper: np.ndarray
-    minimum: float
-    minimizers: np.ndarray
-    trials: int
-
-    @property
-    def dim(self) -> int:
-        return len(self.lower)
-
-    def __call__(self, x) -> float:
-        return float(self.function(np.asarray(x, dtype=float)))
-
-
-PROBLEMS = {
-    "branin": Problem(
-        "branin",
-        branin,
-        np.array([-5.0, 0.0]),
-        np.array([10.0, 15.0]),
-        0.397887357729738,
-        np.array([[-np.pi, 12.275], [np.pi, 2.275], [3 * np.pi, 2.475]]),
-        60,
-    ),
-    "hartmann6": Problem(
-        "hartmann6",
-        hartmann6,
-        np.zeros(6),
-        np.ones(6),
-        -3.32236801141551,
-        np.array([[0.20168952, 0.15001069, 0.47687398, 0.27533243, 0.31165162, 0.65730054]]),
-        60,
-    ),
-    "levy8": Problem("levy8", levy, np.full(8, -10.0), np.full(8, 10.0), 0.0, np.ones((1, 8)), 80),
-}
-
-
-def to_domain(u: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
-    """[-1, 1]^d (this project's search box) onto [lower, upper]."""
-    return lower + (np.asarray(u, dtype=float) + 1) / 2 * (upper - lower)
-
-
-def from_domain(x: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
-    """[lower, upper] onto [-1, 1]^d, the inverse of :func:`to_domain`."""
-    return 2 * (np.asarray(x, dtype=float) - lower) / (upper - lower) - 1
 
 
 def boa_spec(dim: int, seed: int, kernel: str = "se", name: str = "peers", mean: str = "zero"):
@@ -453,7 +385,7 @@ def simple_regret(values, minimum: float) -> np.ndarray:
 
 def _regret_job(job: tuple) -> list[float]:
     method, name, seed, count, kernel = job
-    return run_regret_one(method, PROBLEMS[name], seed, count, kernel)
+    return run_regret_one(method, SUITE[name], seed, count, kernel)
 
 
 def run_jobs(function, jobs: dict, workers: int, log, desc: str = "peers") -> dict:
@@ -482,45 +414,134 @@ def run_jobs(function, jobs: dict, workers: int, log, desc: str = "peers") -> di
     return results
 
 
-def run_regret(problems, methods, seeds, kernel: str, log, trials: dict | None = None, workers: int = 1):
+def run_regret(
+    problems,
+    methods,
+    seeds,
+    kernel: str,
+    log,
+    trials: dict | None = None,
+    workers: int = 1,
+    reused: dict | None = None,
+) -> dict:
+    """``{(function, method, seed): values}`` of every run asked for: those in ``reused`` (as
+    :func:`read_regret_runs` returns them) as they are, the others run (``workers`` processes)."""
+    reused = reused or {}
     jobs = {}
     # The longest runs first, so that two workers finish together.
     for problem in sorted(problems, key=lambda p: -(trials or {}).get(p.name, p.trials) * p.dim):
         count = (trials or {}).get(problem.name, problem.trials)
         for method in sorted(methods, key=lambda m: m.startswith("boa")):
             for seed in seeds:
-                jobs[(problem.name, method, seed)] = (method, problem.name, seed, count, kernel)
-    results = run_jobs(_regret_job, jobs, workers, log, "peers: regret")
+                if (problem.name, method, seed) not in reused:
+                    jobs[(problem.name, method, seed)] = (method, problem.name, seed, count, kernel)
+    results = {**reused, **run_jobs(_regret_job, jobs, workers, log, "peers: regret")}
     for problem in problems:
         for method in methods:
-            finals = [simple_regret(results[(problem.name, method, s)], problem.minimum)[-1] for s in seeds]
+            finals = [problem.regret(results[(problem.name, method, s)])[-1] for s in seeds]
             log(f"regret {problem.name} {method}: median final {np.median(finals):.4g}")
     return results
 
 
-def regret_tables(results: dict, problems, methods, seeds) -> str:
-    lines = []
+def read_regret_runs(folder: Path, problems, methods, seeds, trials: dict | None = None) -> dict:
+    """The runs of the ``regret_{function}.csv`` files :func:`write_regret_csv` wrote in ``folder`` that a
+    run of ``problems`` x ``methods`` x ``seeds`` asks for and that have at least the trials it asks for
+    (``trials``, else the problem's), cut to them: ``{(function, method, seed): values}`` (the raw values)."""
+    runs: dict = {}
     for problem in problems:
-        count = len(results[(problem.name, methods[0], seeds[0])])
-        at = [t for t in REGRET_AT if t <= count] + ([count] if count not in REGRET_AT else [])
-        lines += [
-            f"**{problem.name}** (d = {problem.dim}, minimum {problem.minimum:.6g}), simple regret: median "
-            f"[25th-75th percentile] over {len(seeds)} seeds\n",
-            "| method | " + " | ".join(f"trial {t}" for t in at) + " |",
-            "|---" * (1 + len(at)) + "|",
+        path = Path(folder) / f"regret_{problem.name}.csv"
+        if not path.exists():
+            continue
+        count = (trials or {}).get(problem.name, problem.trials)
+        by_run: dict = {}
+        with open(path, newline="") as source:
+            for row in csv.DictReader(source):
+                run = by_run.setdefault((row["method"], int(row["seed"])), {})
+                run[int(row["trial"])] = float(row["value"])
+        for (method, seed), values in by_run.items():
+            if method in methods and seed in seeds and all(t in values for t in range(1, count + 1)):
+                runs[(problem.name, method, seed)] = [values[t] for t in range(1, count + 1)]
+    return runs
+
+
+def _by_half(problems) -> list[tuple[str, list]]:
+    """The problems grouped by their half of the suite, development, held-out, transform (empty ones left
+    out), each group in the given order."""
+    return [(half, group) for half in HALVES if (group := [p for p in problems if p.half == half])]
+
+
+def _regrets(results: dict, problem: Problem, method: str, seeds) -> np.ndarray:
+    """The (seeds, trials) simple regrets of one method on one problem, in plain units."""
+    count = min(len(results[(problem.name, method, s)]) for s in seeds)
+    return np.array([problem.regret(results[(problem.name, method, s)][:count]) for s in seeds])
+
+
+def _last_trial(results: dict, problem: Problem, methods, seeds) -> int:
+    """The trial of the summary and the verdict: the last of REGRET_AT that every run reached, else the
+    shortest run's last."""
+    count = min(len(results[(problem.name, m, s)]) for m in methods for s in seeds)
+    return min(count, REGRET_AT[-1])
+
+
+def _above(regrets: np.ndarray, threshold: float) -> int:
+    return int(np.sum(regrets > threshold))
+
+
+def _caption(problem: Problem) -> str:
+    units = f", regret divided by {problem.unit:g} (in {problem.transform_of}'s units)"
+    units = "" if problem.unit == 1.0 else units
+    return (
+        f"**{problem.name}** (d = {problem.dim}, minimum {problem.minimum:.6g}, threshold "
+        f"{problem.threshold:.3g}{units})"
+    )
+
+
+def regret_tables(results: dict, problems, methods, seeds) -> str:
+    """Per half of the suite (development, held-out, transform): a table per function of each method's
+    median and mean simple regret (plain units) and the seeds whose regret is above the function's
+    threshold, at the trials of REGRET_AT it reached; then a summary, one row per function, at trial 60."""
+    parts = []
+    for half, group in _by_half(problems):
+        parts.append(f"### {half.capitalize()} functions")
+        for problem in group:
+            last = _last_trial(results, problem, methods, seeds)
+            at = [t for t in REGRET_AT if t < last] + [last]
+            lines = [
+                f"{_caption(problem)}: simple regret over {len(seeds)} seeds, median, mean and the seeds above "
+                "the threshold\n",
+                "| method | " + " | ".join(f"median {t} | mean {t} | above {t}" for t in at) + " |",
+                "|---" * (1 + 3 * len(at)) + "|",
+            ]
+            for method in methods:
+                r = _regrets(results, problem, method, seeds)
+                cells = [
+                    f"{np.median(r[:, t - 1]):.3g} | {np.mean(r[:, t - 1]):.3g} | "
+                    f"{_above(r[:, t - 1], problem.threshold)}/{len(seeds)}"
+                    for t in at
+                ]
+                lines.append(f"| {method} | " + " | ".join(cells) + " |")
+            parts.append("\n".join(lines))
+        lines = [
+            f"Summary of the {half} functions at trial {REGRET_AT[-1]} (or the runs' last): median regret and "
+            f"the seeds above the threshold, {len(seeds)} seeds\n",
+            "| function | threshold | " + " | ".join(f"{m} median | {m} above" for m in methods) + " |",
+            "|---" * (2 + 2 * len(methods)) + "|",
         ]
-        for method in methods:
-            r = np.array([simple_regret(results[(problem.name, method, s)], problem.minimum) for s in seeds])
+        for problem in group:
+            last = _last_trial(results, problem, methods, seeds)
             cells = []
-            for t in at:
-                q = np.percentile(r[:, t - 1], [25, 50, 75])
-                cells.append(f"{q[1]:.3g} [{q[0]:.3g}-{q[2]:.3g}]")
-            lines.append(f"| {method} | " + " | ".join(cells) + " |")
-        lines.append("")
-    return "\n".join(lines).rstrip()
+            for method in methods:
+                r = _regrets(results, problem, method, seeds)[:, last - 1]
+                cells.append(f"{np.median(r):.3g} | {_above(r, problem.threshold)}/{len(seeds)}")
+            name = problem.name if last == REGRET_AT[-1] else f"{problem.name} (trial {last})"
+            lines.append(f"| {name} | {problem.threshold:.3g} | " + " | ".join(cells) + " |")
+        parts.append("\n".join(lines))
+    return "\n\n".join(parts)
 
 
 def write_regret_csv(results: dict, problems, methods, seeds, folder: Path) -> list[Path]:
+    """``regret_{function}.csv`` per problem in ``folder``: method, seed, trial, the raw value (17 digits,
+    so that ``--reuse`` reads back the run exactly) and the simple regret in plain units."""
     folder.mkdir(parents=True, exist_ok=True)
     paths = []
     for problem in problems:
@@ -531,10 +552,8 @@ def write_regret_csv(results: dict, problems, methods, seeds, folder: Path) -> l
             for method in methods:
                 for seed in seeds:
                     values = results[(problem.name, method, seed)]
-                    for t, (v, r) in enumerate(
-                        zip(values, simple_regret(values, problem.minimum), strict=True), 1
-                    ):
-                        writer.writerow([method, seed, t, f"{v:.10g}", f"{r:.6g}"])
+                    for t, (v, r) in enumerate(zip(values, problem.regret(values), strict=True), 1):
+                        writer.writerow([method, seed, t, f"{v:.17g}", f"{r:.6g}"])
         paths.append(path)
     return paths
 
@@ -747,7 +766,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--part", default="all", help="latency, regret, tasks, several of them separated by commas, or all"
     )
-    parser.add_argument("--functions", default=",".join(PROBLEMS), help="test functions (latency, regret)")
+    parser.add_argument(
+        "--functions",
+        default=None,
+        help="test functions, separated by commas (default: regret, the --half's functions of the suite; "
+        f"latency, {','.join(LATENCY_FUNCTIONS)}); all: " + ",".join(SUITE),
+    )
+    parser.add_argument(
+        "--half",
+        choices=(*HALVES, "all"),
+        default="all",
+        help="regret: the suite's functions of this half (--functions, when given, wins)",
+    )
     parser.add_argument(
         "--methods",
         default=None,
@@ -775,13 +805,25 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--write", default=None, help="write the tables to this Markdown file")
     parser.add_argument("--csv-dir", default=None, help="per-trial CSVs (default: <write without .md>/)")
+    parser.add_argument(
+        "--reuse",
+        default=None,
+        metavar="DIR",
+        help="regret: take the runs already in DIR's regret_<function>.csv files (with at least the trials "
+        "asked for) instead of running them; the CSVs written hold them too",
+    )
     args = parser.parse_args(argv)
     if args.paired_from:
         print(paired_constant_table(*read_task_csv(Path(args.paired_from))))
         return 0
 
     limiter = limit_threads()  # noqa: F841 (kept for the whole run)
-    problems = [PROBLEMS[name] for name in args.functions.split(",")]
+    named = None if args.functions is None else args.functions.split(",")
+    unknown_functions = sorted(set(named or ()) - set(SUITE))
+    if unknown_functions:
+        parser.error(
+            f"--functions: unknown {', '.join(unknown_functions)}; expected some of {', '.join(SUITE)}"
+        )
     parts = ("latency", "regret", "tasks") if args.part == "all" else tuple(args.part.split(","))
     unknown = sorted(set(parts) - {"latency", "regret", "tasks"})
     if unknown:
@@ -806,6 +848,7 @@ def main(argv: list[str] | None = None) -> int:
     sections = []
     if "latency" in parts:
         methods = [m for m in LATENCY_METHODS if chosen is None or m in chosen]
+        problems = [SUITE[name] for name in named or LATENCY_FUNCTIONS]
         sizes = [int(s) for s in args.sizes.split(",")]
         t0 = time.monotonic()
         results = run_latency(problems, methods, sizes, args.reps, args.boa_kernel, log)
@@ -825,15 +868,25 @@ def main(argv: list[str] | None = None) -> int:
         seeds = list(range(args.seeds))
         trials = dict(kv.split("=") for kv in args.trials.split(",")) if args.trials else {}
         trials = {k: int(v) for k, v in trials.items()}
+        problems = [SUITE[name] for name in named] if named else problems_of_half(args.half)
+        reused, note = {}, ""
+        if args.reuse:
+            reused = read_regret_runs(Path(args.reuse), problems, methods, seeds, trials)
+            asked = len(problems) * len(methods) * len(seeds)
+            log(f"regret: {len(reused)} of {asked} runs reused from {args.reuse}")
+            note = f" {len(reused)} runs reused from `{args.reuse}` (their per-trial CSVs), the others run."
         t0 = time.monotonic()
-        results = run_regret(problems, methods, seeds, args.boa_kernel, log, trials, args.jobs)
-        note = ""
+        results = run_regret(problems, methods, seeds, args.boa_kernel, log, trials, args.jobs, reused)
         if csv_dir is not None:
             paths = write_regret_csv(results, problems, methods, seeds, csv_dir)
-            note = " Per-trial values and regrets: " + ", ".join(f"`{p}`" for p in paths) + "."
+            note += " Per-trial values and regrets: " + ", ".join(f"`{p}`" for p in paths) + "."
         sections.append(
-            "## Simple regret per trial\n\nRegret = best value so far - the true minimum (the same as the true "
-            "maximum of -f minus this project's best so far). `boa-constant` and `boa-se_ard` are not defaults: "
+            "## Simple regret per trial\n\nRegret = (best value so far - the true minimum) / the function's "
+            "unit (the same as the true maximum of -f minus this project's best so far, over the unit); the "
+            "unit is 1 but for the scaled Hartmann-6 of the transform half (100 and 0.01), so every regret "
+            "of that half is in plain Hartmann-6's units. Threshold: the regret of the best of about 1000 "
+            "uniformly random points (the 0.1th percentile of the regret of 200 000, `bench/functions.py`); "
+            "'above' counts the seeds whose regret is above it. `boa-constant` and `boa-se_ard` are not defaults: "
             "this project's BOA with `gp.mean = constant` (a constant prior mean fitted by the marginal "
             "likelihood; both peers standardize the values, which makes their mean the GP's) and with "
             "`gp.kernel = se_ard` (one length scale per dimension, as both peers have), for comparison. Seeds "
@@ -913,22 +966,68 @@ def latency_verdict(results: dict, problems, sizes) -> str:
 
 
 def regret_verdict(results: dict, problems, seeds, methods) -> str:
-    if "boa" not in methods or "optuna" not in methods or not any(p.name == "hartmann6" for p in problems):
+    """Per half of the suite: whether BOA (``boa``) is no worse than Optuna (``optuna``) on every function
+    at trial 60, in median regret and in seeds above the threshold, and the functions where it is not; for
+    the transform half also how far BOA's regrets are from plain Hartmann-6's, seed by seed and trial by
+    trial. "" without both methods."""
+    if "boa" not in methods or "optuna" not in methods:
         return ""
-    problem = PROBLEMS["hartmann6"]
-    count = len(results[("hartmann6", "boa", seeds[0])])
-    t = min(60, count)
-    med = {
-        m: float(
-            np.median([simple_regret(results[("hartmann6", m, s)], problem.minimum)[t - 1] for s in seeds])
+    lines = [
+        f"Target: on every function, BOA's median regret at trial {REGRET_AT[-1]} no worse than Optuna's and "
+        "no more of its seeds above the threshold."
+    ]
+    for half, group in _by_half(problems):
+        misses = []
+        for problem in group:
+            last = _last_trial(results, problem, ("boa", "optuna"), seeds)
+            median, above = {}, {}
+            for method in ("boa", "optuna"):
+                r = _regrets(results, problem, method, seeds)[:, last - 1]
+                median[method], above[method] = float(np.median(r)), _above(r, problem.threshold)
+            if not (median["boa"] <= median["optuna"] and above["boa"] <= above["optuna"]):
+                at = "" if last == REGRET_AT[-1] else f" at trial {last}"
+                misses.append(
+                    f"{problem.name}{at} (median BOA {median['boa']:.3g}, Optuna {median['optuna']:.3g}; "
+                    f"above the threshold BOA {above['boa']}/{len(seeds)}, Optuna {above['optuna']}/{len(seeds)})"
+                )
+        line = (
+            f"- {half}: met on all {len(group)} functions."
+            if not misses
+            else f"- {half}: met on {len(group) - len(misses)} of {len(group)} functions; not met on "
+            + "; ".join(misses)
+            + "."
         )
-        for m in ("boa", "optuna")
-    }
-    verdict = "met" if med["boa"] <= med["optuna"] else "not met"
-    return (
-        f"Target: median regret after {t} trials on Hartmann-6 no worse than Optuna's: {verdict} "
-        f"(BOA {med['boa']:.4g}, Optuna {med['optuna']:.4g})."
+        if half == "transform":
+            line += " " + transform_invariance(results, group, seeds)
+        lines.append(line)
+    return "\n".join(lines)
+
+
+def transform_invariance(results: dict, transforms, seeds, method: str = "boa") -> str:
+    """Whether ``method``'s regrets (plain units) on each transform problem equal those on the problem it
+    transforms: the largest absolute difference over seeds and trials, when both were run with ``seeds``."""
+    differences, missing = [], []
+    for problem in transforms:
+        plain = SUITE[problem.transform_of]
+        if not all((plain.name, method, s) in results for s in seeds):
+            missing.append(problem.name)
+            continue
+        transformed = _regrets(results, problem, method, seeds)
+        original = _regrets(results, plain, method, seeds)
+        count = min(transformed.shape[1], original.shape[1])
+        differences.append((problem, float(np.max(np.abs(transformed[:, :count] - original[:, :count])))))
+    if not differences:
+        return f"{method}'s runs of the plain function with the same seeds are missing: no comparison."
+    same = all(d <= 1e-9 for _, d in differences)
+    text = (
+        f"{method}'s regrets {'equal' if same else 'differ from'} plain {differences[0][0].transform_of}'s, "
+        "seed by seed and trial by trial (largest absolute difference, plain units: "
+        + ", ".join(f"{p.name} {d:.3g}" for p, d in differences)
+        + ")."
     )
+    if missing:
+        text += f" Not compared (plain runs missing): {', '.join(missing)}."
+    return text
 
 
 if __name__ == "__main__":

@@ -242,10 +242,14 @@ def test_mboa_with_the_constant_mean_is_eq_12_to_16_with_c_and_beta_fitted_toget
     assert suggestion.info.predicted_sd == pytest.approx(sd[0], rel=1e-7)
 
 
-def test_the_zero_mean_is_the_default_and_changes_nothing():
-    """gp.mean defaults to zero, and a study that says so asks exactly what one that does not say it asks."""
-    assert preset().gp.mean == "zero"
-    said = Optimizer(preset(name="c", algorithm="boa", gp={"mean": "zero"}, acquisition={"budget": 60}))
+def test_the_standardized_mean_is_the_default_and_changes_nothing():
+    """gp.mean defaults to standardized, and a study that says so asks exactly what one that does not say it
+    asks; the paper's zero mean is asked for by name."""
+    assert preset().gp.mean == "standardized"
+    assert preset(gp={"mean": "zero"}).gp.mean == "zero"
+    said = Optimizer(
+        preset(name="c", algorithm="boa", gp={"mean": "standardized"}, acquisition={"budget": 60})
+    )
     unsaid = Optimizer(preset(name="c", algorithm="boa", acquisition={"budget": 60}))
     for optimizer in (said, unsaid):
         for theta in np.random.default_rng(3).uniform(-1, 1, size=(5, optimizer.d)):

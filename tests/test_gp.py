@@ -25,7 +25,7 @@ from mboa.service.optimizer.gp import (
     _default_theta,
     _hp_to_theta,
     _log_bounds,
-    _negative_lml_and_grad,
+    _negative_log_posterior_and_grad,
     _objective,
     _PairTerms,
     fit_gp,
@@ -34,6 +34,7 @@ from mboa.service.optimizer.gp import (
     profiled_beta,
     se_kernel,
 )
+from mboa.service.optimizer.prior import log_prior
 
 
 def _data(n: int, d: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -176,14 +177,16 @@ def _fd_grad(theta: np.ndarray, *args, h: float = 1e-6) -> np.ndarray:
         e = np.zeros_like(theta)
         e[i] = h
         grad[i] = (
-            _negative_lml_and_grad(theta + e, *args)[0] - _negative_lml_and_grad(theta - e, *args)[0]
+            _negative_log_posterior_and_grad(theta + e, *args)[0]
+            - _negative_log_posterior_and_grad(theta - e, *args)[0]
         ) / (2 * h)
     return grad
 
 
+@pytest.mark.parametrize("prior", ["none", "gamma", "lognormal"])
 @pytest.mark.parametrize("kernel", ["se", "se_ard"])
 @pytest.mark.parametrize("mean_case", ["boa", "interior_beta", "clipped_beta"])
-def test_analytic_gradient_matches_finite_differences(kernel: str, mean_case: str) -> None:
+def test_analytic_gradient_matches_finite_differences(kernel: str, mean_case: str, prior: str) -> None:
     X, y = _data(20, 3, seed=10)
     m = {"boa": None, "interior_beta": 0.5 * _model_mean(X), "clipped_beta": -_model_mean(X)}[mean_case]
     if mean_case == "interior_beta":
@@ -191,16 +194,14 @@ def test_analytic_gradient_matches_finite_differences(kernel: str, mean_case: st
     hp = HP_SE if kernel == "se" else HP_ARD
     theta = _hp_to_theta(hp)
     terms = _PairTerms(X, kernel)
-    value, grad = _negative_lml_and_grad(theta, terms, y, m)
-    assert value == pytest.approx(
-        -log_marginal_likelihood(
-            X, y, m, hp, 0.0 if m is None else profiled_beta(cho_factor(_ky(X, hp)), y, m)[0]
-        ),
-        rel=1e-10,
-    ), "objective is not -eq. 15 at the profiled beta"
-    fd = _fd_grad(theta, terms, y, m)
+    args = (terms, y, m, False, prior, X.shape[1])
+    value, grad = _negative_log_posterior_and_grad(theta, *args)
+    beta = 0.0 if m is None else profiled_beta(cho_factor(_ky(X, hp)), y, m)[0]
+    expected = -log_marginal_likelihood(X, y, m, hp, beta) - log_prior(theta, prior, X.shape[1])[0]
+    assert value == pytest.approx(expected, rel=1e-10), "objective is not -(eq. 15 + log prior) at the beta"
+    fd = _fd_grad(theta, *args)
     np.testing.assert_allclose(
-        grad, fd, rtol=1e-5, atol=1e-6, err_msg=f"gradient wrong ({kernel}, {mean_case})"
+        grad, fd, rtol=1e-5, atol=1e-6, err_msg=f"gradient wrong ({kernel}, {mean_case}, {prior})"
     )
 
 

@@ -22,10 +22,20 @@ PENDULUM_SPEC = ROOT / "docs" / "specs" / "pendulum-v1.json"
 SEEDS = range(300, 310)  # not benchmark seeds (docs/results/pendulum.md reports 0-9)
 
 
-def told(seed: int, n: int = 3, same_start: bool = False) -> Optimizer:
-    """An MBOA optimizer told ``n`` Pendulum-v1 episodes of its initial design (random thetas)."""
+PAPER_FIT = {"mean": "zero", "prior": "none"}  # the paper's zero mean and maximum likelihood
+
+
+def told(seed: int, n: int = 3, same_start: bool = False, gp: dict | None = None) -> Optimizer:
+    """An MBOA optimizer told ``n`` Pendulum-v1 episodes of random thetas (its initial design, so that the
+    episodes do not depend on the GP: the same for every ``gp`` section)."""
     spec = StudySpec.model_validate(
-        {**json.loads(PENDULUM_SPEC.read_text()), "name": f"own-start-{seed}", "seed": seed}
+        {
+            **json.loads(PENDULUM_SPEC.read_text()),
+            "name": f"own-start-{seed}",
+            "seed": seed,
+            "gp": PAPER_FIT if gp is None else gp,
+            "initial_design": {"n_random": n},
+        }
     )
     optimizer, policy = Optimizer(spec), Policy(spec.policy)
     env, rng = make_gym_env(PENDULUM_ANGLE_ID, spec), np.random.default_rng([seed, 7])
@@ -97,3 +107,39 @@ def test_episodes_from_one_start_state_get_the_papers_fit() -> None:
     at = log_marginal_likelihood(data.X, data.y, data.m_observed, hp, beta)
     for other in (max(beta - 0.01, 0.0), min(beta + 0.01, 1.0)):
         assert at >= log_marginal_likelihood(data.X, data.y, data.m_observed, hp, other) - 1e-9
+
+
+def test_the_standardized_mean_fits_beta_as_the_paper_and_the_gp_to_the_standardized_residual() -> None:
+    """gp.mean standardized (the default): beta is the paper's fit's (the same episodes, eq. 16 against the
+    own first states), the prior mean's constant is the residual's mean, and the kernel maximizes eq. 15 plus
+    the log prior for the residual standardized (no start of an independent fit finds more)."""
+    from mboa.service.optimizer.gp import _hp_to_theta
+    from mboa.service.optimizer.prior import log_prior
+
+    for seed in SEEDS[:4]:
+        paper = told(seed).data_version()
+        data = told(seed, gp={}).data_version()
+        np.testing.assert_array_equal(data.y, paper.y)
+        assert data.fit.beta == pytest.approx(paper.fit.beta, abs=1e-9)
+        residual = data.y - data.fit.beta * data.m_observed
+        assert data.fit.constant == pytest.approx(np.mean(residual), abs=1e-12)
+        s = np.std(residual)
+        standardized = (residual - np.mean(residual)) / s
+        hp = data.fit.hyperparameters
+        ours = log_marginal_likelihood(
+            data.X,
+            standardized,
+            None,
+            type(hp)(hp.signal_variance / s**2, hp.length_scales, hp.noise_variance / s**2),
+            0.0,
+        )
+        theta = np.log([hp.signal_variance / s**2, *hp.length_scales, hp.noise_variance / s**2])
+        ours += log_prior(theta, "lognormal", data.X.shape[1])[0]
+        independent = fit_gp(
+            data.X, standardized, None, restarts=8, rng=np.random.default_rng(2), prior="lognormal"
+        )
+        theirs = independent.log_marginal_likelihood + independent.log_prior
+        assert ours >= theirs - 1e-2, (seed, ours, theirs)
+        assert _hp_to_theta(independent.hyperparameters).shape == theta.shape
+        # the posterior's mean at a completed theta uses c + beta * m
+        assert data.posterior.constant == data.fit.constant

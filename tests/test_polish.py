@@ -128,9 +128,7 @@ def test_a_quadratic_with_an_off_grid_minimum_is_reached_where_direct_alone_stop
     assert np.abs(direct.x - centre).max() > 1e-5, "DIRECT alone should stop on its ternary grid"
     polished = polish_minimize(f, box(4), direct.points, direct.values, 400)
     assert polished.improved
-    # Within 1e-5 (DIRECT's point: 4e-4 away): the quasi-Newton method stops where a step gains less than
-    # polish.FTOL, here absolute (|f| < 1), which leaves the last coordinates a few 1e-6 from the centre.
-    assert np.abs(polished.x - centre).max() < 1e-5
+    assert np.abs(polished.x - centre).max() < 1e-6
     assert polished.fun < 1e-10
 
 
@@ -299,6 +297,7 @@ def test_with_running_trials_the_polished_proposal_beats_directs_under_the_belie
         None,
         data.fit.hyperparameters,
         0.0,
+        data.fit.constant,
     )
     mean, var = believer.predict(np.vstack([with_polish.theta, without.theta]))
     recomputed = log_expected_improvement(mean, var, float(data.y.max()))
@@ -456,58 +455,17 @@ def test_with_the_polish_a_completed_theta_is_proposed_again_only_where_the_acqu
     centres again: 20 of these 120 proposals with the polish off (measured, not asserted). With the polish,
     a proposal repeats a completed theta only where the acquisition's local maximum lies within
     POLISH_AVOID_DISTANCE of it, so that the better point is that policy again: L-BFGS-B (scipy, on the
-    ask's log EI) from the repeated theta ends that near it. Here 3 times, at asks 111, 113 and 114, all the
-    same completed theta, whose local maximum is 3.5-4.1e-4 from it; the bound on their number is a quarter
-    of the count without the polish, and the rule is checked at each."""
+    ask's log EI) from the repeated theta ends that near it. Here once: the 36th ask, whose local maximum is
+    6.4e-4 from the completed theta DIRECT evaluated."""
     from scipy.optimize import minimize
 
     from mboa.service.optimizer.mboa import POLISH_AVOID_DISTANCE
 
     repeats = repeated_completed_thetas(True, 120)
-    assert len(repeats) <= 5
+    assert len(repeats) <= 2
     for s, log_ei in repeats:
         assert s.info.source == "acquisition"
         assert log_ei(s.theta) == pytest.approx(s.info.acquisition, rel=1e-9, abs=1e-12)
         local = minimize(lambda x, f=log_ei: -f(x), s.theta, method="L-BFGS-B", bounds=box(2))
         assert -local.fun >= s.info.acquisition - 1e-9 * abs(s.info.acquisition)
         assert np.abs(local.x - s.theta).max() <= POLISH_AVOID_DISTANCE, (s.theta, local.x)
-
-
-@pytest.mark.parametrize("seed", range(8))
-def test_the_compiled_polish_of_a_gp_posterior_gives_the_python_driven_polish_bit_for_bit(seed):
-    """polish_kernel.polish_posterior (BOA's path) and polish_batches driven from Python by a batch objective
-    (MBOA's path) run one algorithm: on the same acquisition they return the same point, value and counts."""
-    rng = np.random.default_rng([seed, 77])
-    d = int(rng.integers(1, 6))
-    n = int(rng.integers(3, 40))
-    X = rng.uniform(-1, 1, (n, d))
-    y = np.sin(3 * X @ rng.normal(size=d)) + 0.1 * rng.normal(size=n)
-    hp = Hyperparameters(
-        float(rng.uniform(0.3, 3)), rng.uniform(0.1, 1.0, d), float(10 ** rng.uniform(-6, -1))
-    )
-    posterior = GPPosterior(X, y, None, hp, 0.0, constant=float(rng.normal()) if seed % 2 else 0.0)
-    compiled = acquisition_kernel.PosteriorAcquisition(posterior, float(y.max()), log_form=seed % 3 != 0)
-    direct = direct_minimize(compiled, box(d), 150)
-    common = dict(extra_starts=X[:1], avoid=X, avoid_distance=1e-3)
-    fast = polish_minimize(compiled, box(d), direct.points, direct.values, 600, **common)
-    driven = polish_minimize(lambda P: compiled(P), box(d), direct.points, direct.values, 600, **common)
-    assert fast.n_calls > 0 and fast.n_starts >= 2
-    np.testing.assert_array_equal(fast.x, driven.x)
-    assert (fast.fun, fast.improved, fast.n_evaluations, fast.n_calls, fast.n_starts) == (
-        driven.fun,
-        driven.improved,
-        driven.n_evaluations,
-        driven.n_calls,
-        driven.n_starts,
-    )
-    assert fast.fun == compiled(fast.x[None])[0]
-    assert np.abs(X - fast.x).max(axis=1).min() > 1e-3 or not fast.improved
-
-
-def test_a_posterior_acquisition_refuses_a_prior_mean_it_would_leave_out():
-    X = np.array([[0.0], [0.5]])
-    posterior = GPPosterior(
-        X, np.array([0.0, 1.0]), np.array([0.3, 0.2]), Hyperparameters(1.0, [1.0], 0.1), 0.5
-    )
-    with pytest.raises(ValueError, match="prior mean"):
-        acquisition_kernel.PosteriorAcquisition(posterior, 1.0, True)

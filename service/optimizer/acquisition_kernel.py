@@ -18,12 +18,11 @@ cached on disk.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numba
 import numpy as np
 
-__all__ = ["PosteriorAcquisition", "minus_acquisition"]
+__all__ = ["minus_acquisition"]
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)  # as in acquisition.py
 _LOG_SQRT_HALF_PI = 0.5 * math.log(0.5 * math.pi)
@@ -144,11 +143,21 @@ def _minus_acquisition(
     return out
 
 
-def _kernel_arguments(posterior) -> tuple:
-    """The posterior's arrays and scalars as :func:`_minus_acquisition` reads them: X_scaled, inv_length,
-    sf2, L, alpha, constant, beta."""
+def minus_acquisition(
+    posterior, points: np.ndarray, m_points: np.ndarray | None, best: float, log_form: bool
+):
+    """Minus log EI (``log_form``) or minus EI at ``points`` (q, d) under ``posterior`` (a gp.GPPosterior),
+    with ``m_points`` the prior mean m at them (None: no prior mean): ``-acquisition(*posterior.predict(points,
+    m_points), best)``, in one compiled call."""
     X_scaled, inv_length, L = posterior.kernel_inputs
-    return (
+    points = np.ascontiguousarray(points, dtype=float)
+    m = (
+        np.zeros(len(points))
+        if m_points is None or not posterior.has_prior_mean
+        else np.asarray(m_points, float)
+    )
+    return _minus_acquisition(
+        points,
         X_scaled,
         inv_length,
         posterior.hp.signal_variance,
@@ -156,50 +165,10 @@ def _kernel_arguments(posterior) -> tuple:
         posterior.alpha,
         posterior.constant,
         posterior.beta,
+        m,
+        float(best),
+        bool(log_form),
     )
-
-
-def minus_acquisition(
-    posterior, points: np.ndarray, m_points: np.ndarray | None, best: float, log_form: bool
-):
-    """Minus log EI (``log_form``) or minus EI at ``points`` (q, d) under ``posterior`` (a gp.GPPosterior),
-    with ``m_points`` the prior mean m at them (None: no prior mean): ``-acquisition(*posterior.predict(points,
-    m_points), best)``, in one compiled call."""
-    points = np.ascontiguousarray(points, dtype=float)
-    m = (
-        np.zeros(len(points))
-        if m_points is None or not posterior.has_prior_mean
-        else np.asarray(m_points, float)
-    )
-    X_scaled, inv_length, sf2, L, alpha, constant, beta = _kernel_arguments(posterior)
-    return _minus_acquisition(
-        points, X_scaled, inv_length, sf2, L, alpha, constant, beta, m, float(best), bool(log_form)
-    )
-
-
-@dataclass(frozen=True)
-class PosteriorAcquisition:
-    """Minus (log) EI under a ``gp.GPPosterior`` whose prior mean plays no part (BOA: none, or a constant):
-    a batch objective ``points -> values`` like any other, which polish.polish_minimize also recognizes and
-    evaluates inside its compiled loop (polish_kernel.polish_posterior)."""
-
-    posterior: object
-    best: float
-    log_form: bool
-
-    def __post_init__(self) -> None:
-        if self.posterior.has_prior_mean and self.posterior.beta != 0.0:
-            raise ValueError(
-                "PosteriorAcquisition: the posterior has a prior mean (beta != 0); pass m(theta)"
-            )
-
-    def __call__(self, points: np.ndarray) -> np.ndarray:
-        return minus_acquisition(self.posterior, points, None, self.best, self.log_form)
-
-    @property
-    def kernel_arguments(self) -> tuple:
-        """The arguments of polish_kernel.polish_posterior after its counts: the posterior's, best, log_form."""
-        return (*_kernel_arguments(self.posterior), float(self.best), bool(self.log_form))
 
 
 def warm_up() -> None:

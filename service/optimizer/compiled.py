@@ -11,18 +11,9 @@ __all__ = ["warm_up"]
 
 
 def warm_up() -> None:
-    """Compile (or load from the cache) the rollout kernel, DIRECT's steps, the GP fit, the acquisition and
-    its polish."""
-    from mboa.service.optimizer import (
-        acquisition_kernel,
-        direct_kernel,
-        gp_fit_kernel,
-        polish_kernel,
-        rollout_kernel,
-    )
+    """Compile (or load from the cache) the rollout kernel, DIRECT's steps and the acquisition."""
+    from mboa.service.optimizer import acquisition_kernel, direct_kernel, rollout_kernel
 
     rollout_kernel.warm_up()
     direct_kernel.warm_up()
-    gp_fit_kernel.warm_up()
     acquisition_kernel.warm_up()
-    polish_kernel.warm_up()

@@ -9,8 +9,9 @@ What this module holds:
 - the log marginal likelihood of eq. 15, written properly: ``y ~ N(beta * m, K + noise * I)``, where the
   paper's ``K^-1`` in the quadratic form is read as ``(K + noise I)^-1`` to match its determinant term;
 - the closed-form beta of eq. 16 (the weight of the model-based mean of eq. 14), clipped to [0, 1];
-- maximum-marginal-likelihood fitting of the hyperparameters (with beta profiled out for MBOA) using
-  L-BFGS-B and analytic gradients, each evaluation from one Cholesky factor of ``K + noise I``: eq. 15 by
+- maximum-marginal-likelihood fitting of the hyperparameters (with beta profiled out for MBOA), or maximum a
+  posteriori under a prior on them (prior.py), using L-BFGS-B and analytic gradients, each evaluation from
+  one Cholesky factor of ``K + noise I``: eq. 15 by
   triangular solves, and the ``(K + noise I)^-1`` its gradient needs by LAPACK ``dpotri`` from the same
   factor (no solve against the identity);
 - the GP posterior: mean eq. 12 with beta (section 3.3; eq. 8 when there is no prior mean) and
@@ -33,6 +34,8 @@ from scipy.linalg import LinAlgError, cho_solve, cholesky, lapack, solve_triangu
 from scipy.optimize import minimize
 from scipy.spatial.distance import cdist
 
+from mboa.service.optimizer.prior import log_prior
+
 __all__ = [
     "KERNELS",
     "LENGTH_SCALE_BOUNDS",
@@ -46,6 +49,7 @@ __all__ = [
     "profiled_beta",
     "profiled_mean",
     "fit_gp",
+    "at_bounds",
     "best_of_starts",
     "fixed_gp_fit",
 ]
@@ -55,9 +59,11 @@ KERNELS: tuple[str, ...] = ("se", "se_ard")
 # --- Hyperparameter bounds (the box searched by fit_gp, in log space) ---------------------------------------
 #: Length scale. Inputs live in [-1, 1]^d, so the box is 2 wide per dimension. 0.01 (1/200 of the width) is
 #: below anything a realistic number of episodes (n <= ~1000) can resolve: there the kernel is already
-#: white noise at the sample spacing. 20 is 10x the width: at 20 the correlation across the whole box is
-#: >= exp(-0.5 * (2 sqrt(d) / 20)^2) > 0.98 for d <= 4, i.e. the GP is effectively constant / quadratic.
-LENGTH_SCALE_BOUNDS: tuple[float, float] = (0.01, 20.0)
+#: white noise at the sample spacing. 100 is 50x the width: at 100 the correlation across the whole box is
+#: >= exp(-0.5 * (2 sqrt(d) / 100)^2) > 0.99 for d <= 10, i.e. the GP is effectively constant / quadratic;
+#: it lies above the centre of the dimension-scaled prior (prior.py, 8.2 sqrt(d) in our units) for every d
+#: up to 100, so that prior is not cut off by the box.
+LENGTH_SCALE_BOUNDS: tuple[float, float] = (0.01, 100.0)
 #: Signal variance. y is pre-scaled to O(1) by the caller, so a signal standard deviation between 0.01 and
 #: 100 covers everything from "almost no residual left" (a good MBOA model) to a badly mis-scaled target.
 SIGNAL_VARIANCE_BOUNDS: tuple[float, float] = (1e-4, 1e4)
@@ -81,18 +87,6 @@ JITTER_MAX: float = 1e-3
 #: docs/results/gp_fit_tolerance.md (25-400 trials) it saved 6-29 % of the evaluations, and eq. 15 at the
 #: fitted hyperparameters moved by at most 6.9e-8 nats.
 LIKELIHOOD_FTOL: float = 1e-10
-#: Fits of fewer trials than this, per kernel, run compiled (gp_fit_kernel.py), at and above it by scipy's
-#: L-BFGS-B. Both factor with LAPACK; compiled, an evaluation has no Python around it, but the compiled
-#: quasi-Newton method needs more evaluations than L-BFGS-B. One-start fits on Branin, Hartmann-6 and Levy-8
-#: (2 sets of points each): with ``se`` the compiled fit took 1/1.4-1/1.7 of the time at 100 trials and
-#: 0.7-1.1x at 200; with ``se_ard`` 1/1.3-1/2.1 at 64 but 0.5-1.7x at 100 and slower at 200 (more
-#: evaluations with more length scales).
-COMPILED_FIT_MAX_N: dict[str, int] = {"se": 150, "se_ard": 64}
-#: The same limit for fits with a prior mean (MBOA's beta of eq. 16, profiled): there the compiled method's
-#: evaluations grew most (the clip of beta makes eq. 15 kinked), and at 100 trials of a cart-pole MBOA
-#: study the GP fit took 0.054 s compiled against 0.018 s by L-BFGS-B (docs/results/ask_latency.md's split).
-COMPILED_PRIOR_MEAN_FIT_MAX_N: int = 64
-
 _LOG_2PI = float(np.log(2.0 * np.pi))
 
 
@@ -382,6 +376,10 @@ class GPFit:
         Eq. 15 at (hyperparameters, beta, constant).
     constant : float
         c of the prior mean c + beta * m (:func:`profiled_mean`): 0 unless fitted with a constant mean.
+    log_prior : float
+        The hyperparameter prior's log density (prior.py) at the fit; 0 for maximum likelihood.
+    at_bounds : tuple of str
+        The hyperparameters the fit left on a bound of its box (:func:`at_bounds`); empty for fixed ones.
     """
 
     hyperparameters: Hyperparameters
@@ -389,6 +387,8 @@ class GPFit:
     beta_clipped: bool
     log_marginal_likelihood: float
     constant: float = 0.0
+    log_prior: float = 0.0
+    at_bounds: tuple[str, ...] = ()
 
 
 def _pairwise_sq_diffs(X: np.ndarray, kernel: str) -> np.ndarray:
@@ -531,17 +531,40 @@ def _objective(
     return -float(lml), -grad, beta, clipped, c
 
 
-def _negative_lml_and_grad(
+def _negative_log_posterior_and_grad(
     theta: np.ndarray,
     terms: _PairTerms,
     y: np.ndarray,
     prior_mean: np.ndarray | None,
-    constant_mean: bool = False,
+    constant_mean: bool,
+    prior: str,
+    dimension: int,
 ) -> tuple[float, np.ndarray]:
-    """Negative (profiled, when ``prior_mean`` is given or ``constant_mean``) eq. 15 and its analytic gradient
-    in ``theta = [log sf2, log l_1..l_p, log noise]``; the function L-BFGS-B minimizes in :func:`fit_gp`."""
-    value, grad, *_ = _objective(np.asarray(theta, dtype=float), terms, y, prior_mean, constant_mean)
-    return value, grad
+    """Minus (the profiled, when ``prior_mean`` is given or ``constant_mean``, eq. 15 plus the log prior of
+    prior.py) and its analytic gradient in ``theta = [log sf2, log l_1..l_p, log noise]``: the function
+    L-BFGS-B minimizes in :func:`fit_gp` (``prior`` "none": the paper's maximum likelihood)."""
+    theta = np.asarray(theta, dtype=float)
+    value, grad, *_ = _objective(theta, terms, y, prior_mean, constant_mean)
+    if prior == "none":
+        return value, grad
+    prior_value, prior_grad = log_prior(theta, prior, dimension)
+    return value - prior_value, grad - prior_grad
+
+
+def at_bounds(theta: np.ndarray, bounds: np.ndarray) -> tuple[str, ...]:
+    """The hyperparameters of ``theta`` that sit on a bound of the fit's box (within 1e-6 in log units), as
+    ``"signal_variance_low"``, ``"length_scale_high"``, ``"length_scale_3_low"`` (se_ard) or
+    ``"noise_variance_low"``: a fit there is limited by the box, not by the data."""
+    p = len(theta) - 2
+    names = ["signal_variance"] + (["length_scale"] if p == 1 else [f"length_scale_{k}" for k in range(p)])
+    names.append("noise_variance")
+    hits = []
+    for name, value, (low, high) in zip(names, theta, bounds, strict=True):
+        if value <= low + 1e-6:
+            hits.append(f"{name}_low")
+        elif value >= high - 1e-6:
+            hits.append(f"{name}_high")
+    return tuple(hits)
 
 
 def _log_bounds(n_length: int) -> np.ndarray:
@@ -589,8 +612,10 @@ def fit_gp(
     rng: np.random.Generator | int | None = None,
     initial: GPFit | Hyperparameters | None = None,
     constant_mean: bool = False,
+    prior: str = "none",
 ) -> GPFit:
-    """Fit hyperparameters by maximum marginal likelihood (eq. 15), profiling beta (eq. 16) for MBOA.
+    """Fit hyperparameters by maximum marginal likelihood (eq. 15), or maximum a posteriori under one of
+    prior.py's priors, profiling beta (eq. 16) for MBOA.
 
     L-BFGS-B with analytic gradients over ``log signal_variance``, ``log length_scales`` and
     ``log noise_variance`` inside the box :data:`SIGNAL_VARIANCE_BOUNDS`, :data:`LENGTH_SCALE_BOUNDS`,
@@ -621,6 +646,9 @@ def fit_gp(
     constant_mean : bool
         The prior mean is c + beta * m with the constant c profiled too (:func:`profiled_mean`); without it
         c = 0, the paper's.
+    prior : {"none", "gamma", "lognormal"}
+        The hyperparameter prior (prior.py) whose log density is added to eq. 15; "none" (the default here):
+        maximum likelihood, the paper's.
 
     Returns
     -------
@@ -646,15 +674,9 @@ def fit_gp(
     starts += list(gen.uniform(bounds[:, 0], bounds[:, 1], size=(restarts - 1, bounds.shape[0])))
 
     terms = _PairTerms(X, kernel)
-    limit = (
-        COMPILED_FIT_MAX_N[kernel]
-        if m is None
-        else min(COMPILED_FIT_MAX_N[kernel], COMPILED_PRIOR_MEAN_FIT_MAX_N)
+    best_theta = best_of_starts(
+        _negative_log_posterior_and_grad, (terms, y, m, constant_mean, prior, d), starts, bounds
     )
-    if n < limit:  # every start in one compiled call (gp_fit_kernel.py)
-        best_theta = _compiled_best_of_starts(terms, y, m, constant_mean, starts, bounds)
-    else:
-        best_theta = best_of_starts(_negative_lml_and_grad, (terms, y, m, constant_mean), starts, bounds)
     value, _, beta, clipped, c = _objective(best_theta, terms, y, m, constant_mean)
     return GPFit(
         hyperparameters=_theta_to_hp(best_theta),
@@ -662,38 +684,9 @@ def fit_gp(
         beta_clipped=bool(clipped),
         log_marginal_likelihood=-value,
         constant=float(c),
+        log_prior=log_prior(best_theta, prior, d)[0],
+        at_bounds=at_bounds(best_theta, bounds),
     )
-
-
-def _compiled_best_of_starts(
-    terms: _PairTerms,
-    y: np.ndarray,
-    m: np.ndarray | None,
-    constant_mean: bool,
-    starts: list[np.ndarray],
-    bounds: np.ndarray,
-) -> np.ndarray:
-    """:func:`best_of_starts` for the ``se`` and ``se_ard`` kernels in one call of the compiled fit
-    (``gp_fit_kernel.minimize_from_starts``), clipped into ``bounds``."""
-    from mboa.service.optimizer import gp_fit_kernel  # numba is imported on first use only
-
-    prior = np.zeros(len(y)) if m is None else m
-    theta, value, _ = gp_fit_kernel.minimize_from_starts(
-        np.array(starts, dtype=float),
-        np.ascontiguousarray(bounds[:, 0]),
-        np.ascontiguousarray(bounds[:, 1]),
-        terms.stacked(),
-        y,
-        prior,
-        m is not None,
-        constant_mean,
-        LIKELIHOOD_FTOL,
-        1e-7,
-        500,
-    )
-    if not np.isfinite(value):
-        raise LinAlgError("marginal-likelihood optimization failed from every starting point")
-    return np.clip(theta, bounds[:, 0], bounds[:, 1])
 
 
 def best_of_starts(

@@ -20,12 +20,12 @@ Each ask runs the steps of Algorithm 2, each a function of its own module:
    parts: a *base search* of 90% of the budget on the completed trials' posterior (once per data version),
    then each ask's own search, which values the base search's rectangles under its own acquisition (with
    its running trials, step 6) and divides them further for the remaining 10% (DIRECT warm-started).
-   Then a local polish (``polish_minimize``, polish.py): a projected quasi-Newton method (quasi_newton.py)
-   from DIRECT's best 3 distinct points that are not running thetas and from the incumbent (the completed
-   theta of the highest posterior mean), on the same acquisition, each gradient a forward difference evaluated
-   as one batch, never returning a point within POLISH_AVOID_DISTANCE of a completed theta; the polished point
-   is the proposal where it is better than every such DIRECT point by more than POLISH_MARGIN and not within
-   RUNNING_SEPARATION of a running theta (``acquisition.polish``, on by default).
+   Then a local polish (``polish_minimize``, polish.py): L-BFGS-B from DIRECT's best 3 distinct points that
+   are not running thetas and from the incumbent (the completed theta of the highest posterior mean), on the
+   same acquisition, each gradient a forward difference evaluated as one batch, never returning a point
+   within POLISH_AVOID_DISTANCE of a completed theta; the polished point is the proposal where it is better
+   than every such DIRECT point by more than POLISH_MARGIN and not within RUNNING_SEPARATION of a running
+   theta (``acquisition.polish``, on by default).
 6. Running trials: every theta handed out and not yet told is conditioned on as a "kriging believer"
    pseudo-observation (its value set to the posterior mean), which shrinks the variance there, so parallel
    workers get different thetas; a suggestion is never equal to a running theta.
@@ -93,15 +93,19 @@ RUNNING_SEPARATION = 1e-6
 POLISH_MARGIN = 1e-9
 # The polish also starts from the incumbent, the completed theta of the highest posterior mean (eq. 12), as
 # well as from DIRECT's best points: next to the incumbent the acquisition's hill is where a study refines its
-# best policy, and DIRECT's grid has only coarse centres there. With the L-BFGS-B polish of then, BOA's median
-# simple regret after 60 trials over 20 seeds went from 4.7e-3 to 1.2e-3 on Hartmann-6 and from 4.9e-4 to
-# 3.1e-4 on Branin, after 80 trials from 1.26 to 1.10 on Levy-8 (docs/results/polish_incumbent.md).
+# best policy, and DIRECT's grid has only coarse centres there. BOA's median simple regret after 60 trials
+# over 20 seeds went from 4.7e-3 to 1.2e-3 on Hartmann-6 and from 4.9e-4 to 3.1e-4 on Branin, after 80
+# trials from 1.26 to 1.10 on Levy-8 (docs/results/polish_incumbent.md; the zero mean and no prior of then).
 POLISH_FROM_INCUMBENT = True
 # No polished point within this distance (max-norm) of a completed theta is proposed: it is that policy
 # again. Without it the start from the incumbent climbs to points 1e-7-1e-4 from it, and each such trial
 # tells the GP little: BOA's median regret on Branin after 60 trials was 1.1e-2 with no distance, 2.9e-3 at
 # 1e-4 and 3.1e-4 at 1e-3 (20 seeds). 1e-3 of [-1, 1] is below the refinement those regrets need.
 POLISH_AVOID_DISTANCE = 1e-3
+# The GP's data (the returns in the GP's units, and m(D, theta) in them) are rounded to multiples of this
+# (in_units): 2^-30, about 1e-9 of the returns' spread, far below any noise the GP resolves (its noise
+# variance is at least 1e-6 of it, NOISE_VARIANCE_BOUNDS in gp.py).
+UNITS_GRID = 2.0**-30
 # Entropy tag of the generator of one data version (model rollouts' random numbers, GP restarts): a seed
 # sequence of another length than the per-key one [seed, key] of the initial design, so the two never meet.
 DATA_VERSION_STREAM = 1
@@ -145,6 +149,37 @@ def polish_budget(spec: StudySpec) -> int:
     else:
         budget = POLISH_BUDGET_FACTOR * acquisition.budget
     return max(budget, spec.n_params + 1)
+
+
+def return_units(returns: np.ndarray, mean: str, model_based: bool) -> tuple[float, float]:
+    """``(offset, scale)``: the GP sees (return - offset) / scale.
+
+    BOA with gp.mean "standardized": the returns' mean and standard deviation (1 where they are all equal),
+    so that the GP's data are the standardized returns, the same numbers (up to rounding) whatever constant
+    is added to every return or positive constant multiplies them. Otherwise offset 0 and one positive scale
+    that puts the returns on an O(1) scale and changes no posterior: their root mean square, or with gp.mean
+    "constant" (whose c takes their level) the root mean square about their mean. MBOA keeps offset 0
+    whatever the mean, because beta of eq. 16 is fitted against the zero mean (``_standardized_fit``), and
+    m(D, theta) is divided by the same scale.
+    """
+    y = np.asarray(returns, dtype=float)
+    if mean == "standardized" and not model_based:
+        offset, spread = float(np.mean(y)), float(np.std(y))
+        return offset, spread if spread > 1e-12 * float(np.max(np.abs(y))) else 1.0
+    spread = y - np.mean(y) if mean == "constant" else y
+    return 0.0, float(np.sqrt(np.mean(spread**2))) or float(np.sqrt(np.mean(y**2))) or 1.0
+
+
+def in_units(values: np.ndarray, offset: float, scale: float) -> np.ndarray:
+    """(values - offset) / scale, rounded to a multiple of UNITS_GRID.
+
+    Why the rounding: in other units (every return shifted, or multiplied by a positive constant) the same
+    returns give numbers that differ here by a few units in the last place, and the fit's L-BFGS-B and
+    DIRECT's comparisons amplify any difference: without it, BOA on Hartmann-6 shifted by 3.32 asked thetas
+    1e-4 apart from the third ask on and different policies from the 17th. Rounded, they are the same numbers
+    (unless one lies within rounding of a multiple's midpoint), so the same thetas are asked.
+    """
+    return np.round((np.asarray(values, dtype=float) - offset) / scale / UNITS_GRID) * UNITS_GRID
 
 
 @dataclass(frozen=True)
@@ -290,8 +325,9 @@ class ModelMeanMemo:
 class DataVersion:
     """Steps 1-4 for one set of completed trials: what every ask at this data version shares.
 
-    ``X`` and ``y`` are the completed thetas and returns, ``y`` divided by ``scale`` (one positive constant
-    that puts the returns on an O(1) scale for the GP and changes no posterior). ``model_mean`` is the
+    ``X`` and ``y`` are the completed thetas and returns, ``y`` as (return - ``offset``) / ``scale``
+    (:func:`return_units`: for BOA with gp.mean "standardized" the returns standardized, else divided by one
+    positive constant that puts them on an O(1) scale and changes no posterior). ``model_mean`` is the
     memoized m(D, theta) / scale of eq. 11 (None for BOA or with no trajectory), ``m_observed`` its values at
     ``X``, ``fit`` the GP of eq. 15-16 and ``posterior`` eq. 12-13 on the completed trials only. ``timings``
     holds the time it took to build (model fit, model rollouts at ``X``, GP fit).
@@ -314,6 +350,8 @@ class DataVersion:
     # and the study's kernel name; None with the se kernels.
     behaviour: BehaviourKernel | None = None
     kernel: str = "se"
+    # The returns' offset: y = (return - offset) / scale (return_units).
+    offset: float = 0.0
 
     def posterior_on(
         self, X: np.ndarray, y: np.ndarray, m: np.ndarray | None
@@ -616,10 +654,7 @@ class Optimizer:
         timings = {"model_fit": 0.0, "model_rollouts": 0.0, "gp_fit": 0.0}
         rng = np.random.default_rng([self.spec.seed, DATA_VERSION_STREAM, self.n_complete])
         X, y = self._observations.thetas, self._observations.values
-        # One scale for the returns: their root mean square, or with gp.mean "constant" (whose c takes their
-        # level) the root mean square about their mean.
-        spread = y - np.mean(y) if self.spec.gp.mean == "constant" else y
-        scale = float(np.sqrt(np.mean(spread**2))) or float(np.sqrt(np.mean(y**2))) or 1.0
+        offset, scale = return_units(y, self.spec.gp.mean, self.model_based)
         models = self._model_means(rng, scale, timings)
         memo, m_observed, m_own_start = None, None, None
         if models is not None:
@@ -643,13 +678,14 @@ class Optimizer:
             divergences = behaviour.divergence(behaviour.generating, behaviour.generating) / behaviour.unit
             timings["divergence"] = time.perf_counter() - started
         started = time.perf_counter()
-        fit = self._fit_gp(X, y / scale, m_observed, m_own_start, scale, rng, divergences)
-        posterior = condition(fit, behaviour, self.spec.gp.kernel, X, y / scale, m_observed)
+        y_units = in_units(y, offset, scale)  # the returns in the GP's units
+        fit = self._fit_gp(X, y_units, m_observed, m_own_start, scale, rng, divergences)
+        posterior = condition(fit, behaviour, self.spec.gp.kernel, X, y_units, m_observed)
         timings["gp_fit"] = time.perf_counter() - started
         self._data = DataVersion(
             self.n_complete,
             X,
-            y / scale,
+            y_units,
             scale,
             memo,
             m_observed,
@@ -659,6 +695,7 @@ class Optimizer:
             m_own_start=m_own_start,
             behaviour=behaviour,
             kernel=self.spec.gp.kernel,
+            offset=offset,
         )
         return self._data
 
@@ -745,17 +782,13 @@ class Optimizer:
         polished = None
         free = self._away_from(result.points, running, SAME_THETA_TOLERANCE)
         if acquisition_spec.polish and free.any():
-            # The local polish (polish.py): quasi-Newton from DIRECT's best distinct points that are not
-            # running thetas, on the same acquisition (its model means memoized; without them, in one compiled
-            # call). Its best point joins DIRECT's after them, so it is the proposal only where it is strictly
-            # better than every DIRECT point that may be proposed, and never within RUNNING_SEPARATION of a
-            # running theta (its finite differences would otherwise hand out a running policy again, a step of
-            # 1e-7 away).
-            compiled = isinstance(posterior, GPPosterior) and memo is None  # no m(theta) to roll out
+            # The local polish (polish.py): L-BFGS-B from DIRECT's best distinct points that are not running
+            # thetas, on the same acquisition (its model means memoized). Its best point joins DIRECT's after
+            # them, so it is the proposal only where it is strictly better than every DIRECT point that may
+            # be proposed, and never within RUNNING_SEPARATION of a running theta (its finite differences
+            # would otherwise hand out a running policy again, a step of 1e-7 away).
             polished = polish_minimize(
-                acquisition_kernel.PosteriorAcquisition(posterior, best, log_form)
-                if compiled
-                else minus_acquisition(posterior, counted=False),
+                minus_acquisition(posterior, counted=False),
                 bounds,
                 result.points[free],
                 result.values[free],
@@ -783,7 +816,7 @@ class Optimizer:
             beta=fit.beta if self.model_based else None,
             beta_clipped=fit.beta_clipped if self.model_based else None,
             hyperparameters=self._reported_hyperparameters(data),
-            predicted_mean=float(mean[0] * scale),
+            predicted_mean=float(mean[0] * scale + data.offset),
             predicted_sd=float(np.sqrt(max(var[0], 0.0)) * scale),
             model_mean=None if m_theta is None else float(m_theta[0] * scale),
             acquisition=float(-value),
@@ -806,8 +839,11 @@ class Optimizer:
             "length_scales": lengths,
             "noise_variance": hp.noise_variance * scale**2,
         }
-        if self.spec.gp.mean == "constant":
-            reported["constant_mean"] = data.fit.constant * scale  # c of the prior mean c + beta * m
+        if self.spec.gp.mean != "zero":
+            # c of the prior mean c + beta * m (the fitted constant, or the standardized mean's)
+            reported["constant_mean"] = data.fit.constant * scale + data.offset
+        if data.fit.at_bounds:
+            reported["at_bounds"] = list(data.fit.at_bounds)
         if data.behaviour is not None:
             reported["behaviour_scale"] = hp.behaviour_scale
             reported["divergence_unit"] = data.behaviour.unit
@@ -852,7 +888,7 @@ class Optimizer:
             m = model_mean(
                 thetas, model, self.policy, self._model.termination, draws, model_spec.horizon_reward, starts
             )
-            return np.clip(m / scale, -MODEL_MEAN_CLIP, MODEL_MEAN_CLIP)
+            return np.clip(in_units(m, 0.0, scale), -MODEL_MEAN_CLIP, MODEL_MEAN_CLIP)
 
         memo = ModelMeanMemo(prior_mean, self.d)
         one_start = bool(np.all(initial_states == initial_states[0]))
@@ -902,37 +938,81 @@ class Optimizer:
             if gp.uses_behaviour:
                 behaviour_hp = BehaviourHyperparameters(sf2, gp.behaviour_scale, lengths, sn2)
 
-                def fit(prior_mean: np.ndarray | None, residual: np.ndarray) -> GPFit:
+                def fit(prior_mean: np.ndarray | None, residual: np.ndarray, prior: str = "none") -> GPFit:
                     return fixed_behaviour_fit(
                         divergences, X, residual, prior_mean, behaviour_hp, gp.kernel, constant
                     )
             else:
                 hp = Hyperparameters(sf2, lengths, sn2)
 
-                def fit(prior_mean: np.ndarray | None, residual: np.ndarray) -> GPFit:
+                def fit(prior_mean: np.ndarray | None, residual: np.ndarray, prior: str = "none") -> GPFit:
                     return fixed_gp_fit(X, residual, prior_mean, hp, constant)
         else:
             # No warm start from an earlier data version: the fit is a function of this data version alone.
             restarts = gp_restarts(gp.restarts, len(X))
 
-            fitter, inputs = (fit_behaviour_gp, (divergences, X)) if gp.uses_behaviour else (fit_gp, (X,))
+            def fit(prior_mean: np.ndarray | None, residual: np.ndarray, prior: str = "none") -> GPFit:
+                common = dict(kernel=gp.kernel, restarts=restarts, rng=rng, constant_mean=constant)
+                if gp.uses_behaviour:  # the behaviour kernel's fit is maximum likelihood (no prior)
+                    return fit_behaviour_gp(divergences, X, residual, prior_mean, **common)
+                return fit_gp(X, residual, prior_mean, prior=prior, **common)
 
-            def fit(prior_mean: np.ndarray | None, residual: np.ndarray) -> GPFit:
-                return fitter(
-                    *inputs,
-                    residual,
-                    prior_mean,
-                    kernel=gp.kernel,
-                    restarts=restarts,
-                    rng=rng,
-                    constant_mean=constant,
-                )
-
+        if gp.mean == "standardized":
+            return self._standardized_fit(fit, y, m, m_own_start, gp.prior, gp.fit == "fixed")
         if m is None or m_own_start is None or np.array_equal(m, m_own_start):
-            return fit(m, y)
-        beta_fit = fit(m_own_start, y)  # eq. 16 against each episode's own first state
-        around = fit(None, y - beta_fit.beta * m)  # eq. 15 at that beta
+            return fit(m, y, gp.prior)
+        beta_fit = fit(m_own_start, y, gp.prior)  # eq. 16 against each episode's own first state
+        around = fit(None, y - beta_fit.beta * m, gp.prior)  # eq. 15 at that beta
         return replace(around, beta=beta_fit.beta, beta_clipped=beta_fit.beta_clipped)
+
+    @staticmethod
+    def _standardized_fit(
+        fit: Callable[..., GPFit],
+        y: np.ndarray,
+        m: np.ndarray | None,
+        m_own_start: np.ndarray | None,
+        prior: str,
+        fixed: bool,
+    ) -> GPFit:
+        """Step 3 with gp.mean "standardized": beta of eq. 16 as in the paper, then the GP of the residual
+        standardized.
+
+        MBOA: beta is eq. 16 (profiled, clipped to [0, 1]) in the paper's fit, the hyperparameters maximizing
+        eq. 15 under the zero mean (against ``m_own_start`` where the episodes start from different states,
+        :meth:`_fit_gp`). Against the zero mean, beta is identified even where every trial returned alike
+        (mountain car's timeouts); with a free constant it is not (docs/results/constant_mean.md). Then the
+        residual r = y - beta * m is standardized, its mean c taken out and divided by its standard deviation
+        s, and the hyperparameters fitted to it under ``prior`` (prior.py, written for that scale) with the
+        zero mean; mapped back, the prior mean is c + beta * m and the kernel's variances are times s^2. With
+        beta = 0 (a model that predicts nothing, or BOA, whose returns the data version has standardized
+        already, so that c = 0 and s = 1 up to rounding) this is BOA on standardized returns, as Optuna's
+        GPSampler and scikit-optimize fit theirs. Fixed hyperparameters (``fixed``) stay as given, in return
+        units, and only c is taken out.
+        """
+        beta, clipped = 0.0, False
+        if m is not None:
+            reference = m if m_own_start is None else m_own_start
+            beta_fit = fit(reference, y)  # eq. 15-16, the paper's zero mean and maximum likelihood
+            beta, clipped = beta_fit.beta, beta_fit.beta_clipped
+        residual = y if m is None else y - beta * m
+        c = float(np.mean(residual))
+        spread = float(np.std(residual))
+        s = spread if spread > 1e-12 * float(np.max(np.abs(residual))) else 1.0
+        if fixed:
+            around = fit(None, residual - c)
+            return replace(around, beta=beta, beta_clipped=clipped, constant=c + around.constant)
+        around = fit(None, (residual - c) / s, prior)
+        hp = around.hyperparameters
+        return replace(
+            around,
+            hyperparameters=replace(
+                hp, signal_variance=hp.signal_variance * s**2, noise_variance=hp.noise_variance * s**2
+            ),
+            beta=beta,
+            beta_clipped=clipped,
+            constant=c + s * around.constant,
+            log_marginal_likelihood=around.log_marginal_likelihood - len(y) * np.log(s),
+        )
 
     @staticmethod
     def _away_from(points: np.ndarray, running: np.ndarray, tolerance: float) -> np.ndarray:

@@ -1,5 +1,4 @@
-"""A local polish of DIRECT's best points by a projected quasi-Newton method, with finite differences
-evaluated as one batch.
+"""A local polish of DIRECT's best points by L-BFGS-B, with finite differences evaluated as one batch.
 
 MBOA maximizes expected improvement (Wilson, Fern & Tadepalli, ECML 2010, eq. 5-6, in the log form of
 acquisition.py) over [-1, 1]^d with DIRECT (paper section 4.1; direct.py). Every point DIRECT evaluates is
@@ -7,9 +6,8 @@ the centre of a rectangle of its ternary grid, so without a local step every pro
 close to the acquisition's maximum only to the side of the smallest rectangle there, and bit-identical to
 an earlier proposal whenever the grid gives the same centre again. :func:`polish_minimize` goes on from the
 best few *distinct* DIRECT points, and from any further starts the caller gives (the optimizer gives the
-incumbent, its best completed theta), with the projected quasi-Newton method of quasi_newton.py (BFGS
-inside the box, the stops of scipy's L-BFGS-B) on the same batch objective (minus the acquisition), and
-returns the best point it saw that is not within
+incumbent, its best completed theta), with L-BFGS-B (:func:`scipy.optimize.minimize`, box bounds) on the
+same batch objective (minus the acquisition), and returns the best point it saw that is not within
 ``avoid_distance`` of an avoided point (the completed thetas), or DIRECT's own best when it saw nothing
 strictly better, so it is never worse than DIRECT alone.
 
@@ -19,20 +17,18 @@ objective, which is what MBOA needs: its objective runs the model rollouts of eq
 whole batch of thetas. The objective may be piecewise (MBOA's m(D, theta) jumps where a simulated episode's
 termination step changes), so the polish guards against garbage: it is capped in points (never more than
 ``max_evaluations`` are evaluated, shared among the starts), a start ends at its first non-finite value,
-and the result is the best value seen at *any* evaluated point, compared with DIRECT's best.
-
-The steps are compiled (polish_kernel.py). Any batch objective drives them from Python, one call per
-gradient; minus (log) EI under a GP posterior without a prior mean
-(``acquisition_kernel.PosteriorAcquisition``, BOA's) is evaluated inside them, the whole polish in one
-compiled call, with the same result. No I/O; deterministic (no random numbers).
+and the result is the best value seen at *any* evaluated point, compared with DIRECT's best. Pure
+numpy/scipy, no I/O; deterministic (no random numbers).
 """
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.optimize import minimize
 
 __all__ = ["PolishResult", "polish_minimize", "polish_starts"]
 
@@ -44,11 +40,6 @@ FD_STEP = 1e-7
 #: best points cluster in the rectangles around one optimum, and polishing three of them would climb the same
 #: hill three times.
 START_SEPARATION = 0.05
-#: The quasi-Newton method's stops (quasi_newton.py): a relative decrease below FTOL, a projected gradient
-#: below GTOL; scipy's L-BFGS-B defaults (factr 1e7 times the machine epsilon, pgtol 1e-5), which the polish
-#: used when it ran scipy's L-BFGS-B.
-FTOL = 1e7 * np.finfo(float).eps
-GTOL = 1e-5
 
 
 @dataclass(frozen=True)
@@ -67,7 +58,7 @@ class PolishResult:
     n_evaluations : int
         Points the polish evaluated (never more than ``max_evaluations``).
     n_calls : int
-        Calls of the batch objective (one per function-and-gradient evaluation).
+        Calls of the batch objective (one per L-BFGS-B function-and-gradient evaluation).
     n_starts : int
         Starts polished (the distinct DIRECT points and the extra starts it went on from).
     """
@@ -78,6 +69,10 @@ class PolishResult:
     n_evaluations: int
     n_calls: int
     n_starts: int
+
+
+class _OutOfBudget(Exception):
+    """Raised inside the L-BFGS-B objective to end a start (budget spent or a non-finite value)."""
 
 
 def polish_starts(
@@ -127,15 +122,14 @@ def polish_minimize(
     avoid: np.ndarray | None = None,
     avoid_distance: float = 0.0,
 ) -> PolishResult:
-    """Polish the best few of DIRECT's points inside the box (quasi_newton.py); never worse than DIRECT's best.
+    """Polish the best few of DIRECT's points with L-BFGS-B inside the box; never worse than DIRECT's best.
 
     Parameters
     ----------
     objective_batch : callable
         ``(k, d)`` points inside ``bounds`` -> ``(k,)`` values to minimize (for MBOA: minus (log) expected
         improvement, eq. 5-6, the same closure DIRECT used). Called once per function-and-gradient
-        evaluation with ``d + 1`` points: the centre, then one perturbed point per coordinate. An
-        ``acquisition_kernel.PosteriorAcquisition`` is evaluated inside the compiled polish instead.
+        evaluation of L-BFGS-B with ``d + 1`` points: the centre, then one perturbed point per coordinate.
     bounds : array_like
         ``(d, 2)``: ``[low, high]`` per dimension.
     points, values : numpy.ndarray
@@ -166,48 +160,61 @@ def polish_minimize(
     PolishResult
         The best point (the polish's if strictly better than DIRECT's best, else DIRECT's best) and counts.
     """
-    from mboa.service.optimizer import polish_kernel  # numba is imported on first use only
-    from mboa.service.optimizer.acquisition_kernel import PosteriorAcquisition
-
     b = np.asarray(bounds, dtype=float)
-    low, high = np.ascontiguousarray(b[:, 0]), np.ascontiguousarray(b[:, 1])
+    low, high = b[:, 0], b[:, 1]
     d = len(low)
     points = np.asarray(points, dtype=float).reshape(-1, d)
     values = np.asarray(values, dtype=float).reshape(-1)
+    budget = int(max_evaluations)
     if not np.isfinite(values).any():  # nothing to compare with: DIRECT's first point as DIRECT returns it
         return PolishResult(points[0].copy(), float(values[0]), False, 0, 0, 0)
     direct_best = int(np.argmin(np.where(np.isfinite(values), values, np.inf)))  # the first best, as DIRECT's
-    starts = points[polish_starts(points, values, n_starts, separation, high - low)]
+    starts = polish_starts(points, values, n_starts, separation, high - low)
+    start_points = [points[i] for i in starts.tolist()]
     if extra_starts is not None:
-        starts = np.vstack([starts, np.clip(np.asarray(extra_starts, dtype=float).reshape(-1, d), low, high)])
+        start_points += list(np.clip(np.asarray(extra_starts, dtype=float).reshape(-1, d), low, high))
     avoided = np.empty((0, d)) if avoid is None or avoid_distance <= 0 else np.asarray(avoid).reshape(-1, d)
-    best_x, best_f = points[direct_best].copy(), np.array([values[direct_best]])
-    counts = np.zeros(3, dtype=np.int64)
-    common = (
-        np.ascontiguousarray(starts),
-        low,
-        high,
-        int(max_evaluations),
-        float(step),
-        FTOL,
-        GTOL,
-        np.ascontiguousarray(avoided, dtype=float),
-        float(avoid_distance),
-        best_x,
-        best_f,
-    )
-    if isinstance(objective_batch, PosteriorAcquisition):  # the whole polish in one compiled call
-        polish_kernel.polish_posterior(*common, counts, *objective_batch.kernel_arguments)
-    else:
-        batch, f = np.empty((d + 1, d)), np.empty(d + 1)
-        for _ in polish_kernel.polish_batches_from_python(*common, batch, f, counts):
-            f[:] = np.asarray(objective_batch(batch.copy()), dtype=float).reshape(d + 1)
-    improved = best_f[0] < float(values[direct_best])
-    return PolishResult(
-        best_x,
-        float(best_f[0]),
-        bool(improved),
-        int(counts[polish_kernel.POINTS]),
-        int(counts[polish_kernel.CALLS]),
-        int(counts[polish_kernel.STARTS]),
-    )
+    best = {"x": points[direct_best].copy(), "f": float(values[direct_best])}
+    used = {"points": 0, "calls": 0}
+    eye = np.eye(d)
+
+    def value_and_gradient(x: np.ndarray, allowance: int) -> tuple[float, np.ndarray]:
+        if used["points"] + d + 1 > allowance:
+            raise _OutOfBudget
+        x = np.clip(x, low, high)
+        h = np.where(x + step <= high, step, -step)  # one-sided, inside the box
+        batch = np.vstack([x, x + eye * h])  # (d + 1, d): the centre, then one step along each coordinate
+        f = np.asarray(objective_batch(batch), dtype=float).reshape(d + 1)
+        used["points"] += d + 1
+        used["calls"] += 1
+        finite = np.isfinite(f)
+        candidate = np.where(finite, f, np.inf)
+        while candidate.min() < best["f"]:  # the batch's best points, best first, until one may be the result
+            at = int(np.argmin(candidate))
+            if not len(avoided) or np.abs(avoided - batch[at]).max(axis=1).min() > avoid_distance:
+                best["x"], best["f"] = batch[at].copy(), float(f[at])
+                break
+            candidate[at] = np.inf  # this near a completed theta: that policy again, never the result
+        if not finite.all():
+            raise _OutOfBudget  # garbage: this start ends here
+        return float(f[0]), (f[1:] - f[0]) / (np.diagonal(batch[1:]) - x)  # the steps as rounded
+
+    n_done = 0
+    for j, start in enumerate(start_points):
+        share = (budget - used["points"]) // (len(start_points) - j)
+        if share < d + 1:
+            continue
+        allowance = used["points"] + share
+        n_done += 1
+        with contextlib.suppress(_OutOfBudget):  # the start ends there; its best point is kept
+            minimize(
+                value_and_gradient,
+                start,
+                args=(allowance,),
+                jac=True,
+                method="L-BFGS-B",
+                bounds=b,
+                options={"maxfun": share // (d + 1), "maxiter": share},
+            )
+    improved = best["f"] < float(values[direct_best])
+    return PolishResult(best["x"], best["f"], bool(improved), used["points"], used["calls"], n_done)
