@@ -1,6 +1,6 @@
 """The GP fit's stopping tolerance (``gp.LIKELIHOOD_FTOL``): the fit of an ask at its default restarts, with
 the tolerance before (``--old``, 1e-12) and now, on the latency points of ``bench/peers.py``, by scipy's
-L-BFGS-B at every size (the compiled fit below ``gp.COMPILED_FIT_MAX_N`` trials stops by the same rule).
+L-BFGS-B at every size (maximum likelihood: ``prior="none"``).
 
 For each test function (Branin, Hartmann-6, Levy-8), size n and repetition, the inputs are the peers
 benchmark's uniformly random points of the box mapped into [-1, 1]^d and the targets minus the function's
@@ -38,21 +38,20 @@ from mboa.service.optimizer.mboa import gp_restarts  # noqa: E402
 def counted_fit(X: np.ndarray, y: np.ndarray, constant: bool, ftol: float) -> tuple[gp.GPFit, int, float]:
     """fit_gp at the default restarts with ``LIKELIHOOD_FTOL = ftol``: the fit, its evaluations, seconds."""
     calls = {"n": 0}
-    objective = gp._negative_lml_and_grad
+    objective = gp._negative_log_posterior_and_grad
 
     def counting(*args, **kwargs):
         calls["n"] += 1
         return objective(*args, **kwargs)
 
-    saved = gp.LIKELIHOOD_FTOL, gp.COMPILED_FIT_MAX_N
-    gp.LIKELIHOOD_FTOL, gp._negative_lml_and_grad = ftol, counting
-    gp.COMPILED_FIT_MAX_N = dict.fromkeys(saved[1], 0)  # L-BFGS-B's fit
+    saved = gp.LIKELIHOOD_FTOL
+    gp.LIKELIHOOD_FTOL, gp._negative_log_posterior_and_grad = ftol, counting
     try:
         started = time.perf_counter()
         fit = gp.fit_gp(X, y, None, restarts=gp_restarts(None, len(X)), rng=1, constant_mean=constant)
         seconds = time.perf_counter() - started
     finally:
-        (gp.LIKELIHOOD_FTOL, gp.COMPILED_FIT_MAX_N), gp._negative_lml_and_grad = saved, objective
+        gp.LIKELIHOOD_FTOL, gp._negative_log_posterior_and_grad = saved, objective
     return fit, calls["n"], seconds
 
 

@@ -84,7 +84,6 @@ METHODS = ("boa", "boa-constant", "boa-se_ard", "optuna", "skopt")
 LATENCY_METHODS = ("boa", "optuna", "optuna-warm", "skopt")
 TASK_METHODS = ("mboa", "mboa-constant", "boa", "boa-constant", "optuna", "skopt")
 CONSTANT = "-constant"  # the suffix of a method run with gp.mean "constant"
-ARD = "-se_ard"  # the suffix (before CONSTANT) of a method run with gp.kernel "se_ard"
 REGRET_AT = (20, 40, 60)  # the regret tables' trials; the summary and the verdict are at the last
 
 
@@ -117,11 +116,12 @@ NOTES = """## Setup
   the package registry with its CUDA libraries: the venv is about 5.8 GB)."""
 
 
-def boa_spec(dim: int, seed: int, kernel: str = "se", name: str = "peers", mean: str = "zero"):
+def boa_spec(dim: int, seed: int, kernel: str = "se", name: str = "peers", **gp):
     """This project's BOA study of a d-dimensional black box: every setting at the StudySpec default (the
-    ``se`` kernel with 5 restarts, log EI maximized by DIRECT with budget 400, one random initial theta)
-    but ``gp.kernel`` and ``gp.mean``; the policy section only sets d (a linear policy on a d-dimensional
-    observation, never run)."""
+    ``se`` kernel fitted with the default prior and restarts on the standardized returns, log EI maximized
+    by DIRECT with budget 400 and polished, one random initial theta) but ``gp.kernel`` and the other ``gp``
+    fields given; the policy section only sets d (a linear policy on a d-dimensional observation, never
+    run)."""
     from mboa.client.schema import StudySpec
 
     return StudySpec.model_validate(
@@ -129,7 +129,7 @@ def boa_spec(dim: int, seed: int, kernel: str = "se", name: str = "peers", mean:
             "name": name,
             "algorithm": "boa",
             "seed": seed,
-            "gp": {"kernel": kernel, "mean": mean},
+            "gp": {"kernel": kernel, **gp},
             "policy": {
                 "family": "linear_gaussian",
                 "observation_size": dim,
@@ -229,14 +229,31 @@ class SkoptMethod:
         self.optimizer.tell([[float(v) for v in xi] for xi in X], [float(v) for v in y], fit=False)
 
 
+#: The variant suffixes of ``boa`` and ``mboa`` (``boa-se_ard-zero``, ``mboa-constant``): each sets one field of
+#: the gp section.
+VARIANTS = {
+    "se_ard": ("kernel", "se_ard"),
+    "constant": ("mean", "constant"),
+    "zero": ("mean", "zero"),
+    "standardized": ("mean", "standardized"),
+    "gamma": ("prior", "gamma"),
+    "lognormal": ("prior", "lognormal"),
+    "noprior": ("prior", "none"),
+}
+
+
 def gp_variant(name: str) -> tuple[str, dict]:
-    """``boa``, ``mboa`` and their variants ``<algorithm>[-se_ard][-constant]``: the algorithm and the gp
-    section's overrides (``gp.kernel: se_ard``, ``gp.mean: constant``); ValueError for any other name."""
-    algorithm, overrides = name, {}
-    if algorithm.endswith(CONSTANT):
-        algorithm, overrides["mean"] = algorithm.removesuffix(CONSTANT), "constant"
-    if algorithm.endswith(ARD):
-        algorithm, overrides["kernel"] = algorithm.removesuffix(ARD), "se_ard"
+    """``boa``, ``mboa`` and their variants ``<algorithm>[-suffix]...`` (:data:`VARIANTS`: ``-se_ard`` for
+    gp.kernel se_ard, ``-constant``, ``-zero`` (the paper's raw zero mean) or ``-standardized`` for gp.mean,
+    ``-gamma``, ``-lognormal`` or ``-noprior`` for gp.prior): the algorithm and the gp section's overrides;
+    ValueError for any other name."""
+    algorithm, *suffixes = name.split("-")
+    overrides = {}
+    for suffix in suffixes:
+        if suffix not in VARIANTS:
+            raise ValueError(f"unknown method {name!r}: unknown suffix {suffix!r}")
+        field, value = VARIANTS[suffix]
+        overrides[field] = value
     if algorithm not in ("boa", "mboa"):
         raise ValueError(f"unknown method {name!r}")
     return algorithm, overrides
@@ -245,7 +262,7 @@ def gp_variant(name: str) -> tuple[str, dict]:
 def make_method(name: str, lower, upper, seed: int, kernel: str = "se"):
     if name.startswith("boa"):
         _, gp = gp_variant(name)
-        spec = boa_spec(len(lower), seed, gp.get("kernel", kernel), mean=gp.get("mean", "zero"))
+        spec = boa_spec(len(lower), seed, gp.pop("kernel", kernel), **gp)
         return BoaMethod(lower, upper, seed, spec=spec)
     if name.startswith("optuna"):
         return OptunaMethod(lower, upper, seed)

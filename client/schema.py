@@ -527,8 +527,7 @@ class GPSpec(_Strict):
 
 class AcquisitionSpec(_Strict):
     """Expected improvement (eq. 5-6), in log form by default, maximized by DIRECT over [-1, 1]^d, then
-    polished locally by a projected quasi-Newton method (service/optimizer/polish.py) unless ``polish`` is
-    false."""
+    polished locally by L-BFGS-B (service/optimizer/polish.py) unless ``polish`` is false."""
 
     kind: Literal["log_ei", "ei"] = Field(
         default="log_ei",
@@ -555,8 +554,7 @@ class AcquisitionSpec(_Strict):
     )
     polish: bool = Field(
         default=True,
-        description="after DIRECT, polish the acquisition by a projected quasi-Newton method (BFGS inside the "
-        "box) from DIRECT's best 3 distinct points "
+        description="after DIRECT, polish the acquisition by L-BFGS-B from DIRECT's best 3 distinct points "
         "and from the completed theta of the highest posterior mean, inside [-1, 1]^d; the proposal is the "
         "polished point only where it is strictly better, and never within 1e-3 (max-norm) of a completed "
         "theta",
@@ -1133,6 +1131,12 @@ class ModelDiagnostics(_Strict):
         default_factory=list,
         description="beta of eq. 16 (the weight of m in the GP's prior mean, clipped to [0, 1]) at the "
         "study's last asks that fitted it, oldest first",
+    )
+    gp_at_bounds: list[str] = Field(
+        default_factory=list,
+        description="the GP hyperparameters that the fit of the study's last acquisition ask (eq. 15, with "
+        "the prior of gp.prior) left on a bound of its search box, e.g. length_scale_low or "
+        "noise_variance_high; empty when none: a fit on a bound is limited by the box, not by the data",
     )
     warnings: list[str] = Field(
         default_factory=list, description="what the numbers above say, in plain sentences"

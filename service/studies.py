@@ -1371,7 +1371,11 @@ class Studies:
         infos = {t.id: json.loads(t.info_json) for t in trials}
         model_returns = [(infos[t.id].get("model_mean"), t.value) for t in complete]
         betas = [infos[t.id].get("beta") for t in trials]
-        return self._compute.call(model_diagnostics, state.spec, episodes, model_returns, betas, thetas)
+        fitted = [infos[t.id] for t in trials if infos[t.id].get("source") == "acquisition"]
+        at_bounds = ((fitted[-1].get("hyperparameters") or {}).get("at_bounds") or []) if fitted else []
+        return self._compute.call(
+            model_diagnostics, state.spec, episodes, model_returns, betas, thetas, gp_at_bounds=at_bounds
+        )
 
     # -- background ----------------------------------------------------------------------------------------
     def start_lease_watcher(self, interval: float = 1.0) -> None:

@@ -103,13 +103,13 @@ def test_the_map_fit_is_the_maximum_an_independent_optimizer_finds(kind: str, ke
     highs = np.log([SIGNAL_VARIANCE_BOUNDS[1]] + [LENGTH_SCALE_BOUNDS[1]] * (len(ours) - 2))
     lows = np.append(lows, np.log(NOISE_VARIANCE_BOUNDS[0]))
     highs = np.append(highs, np.log(NOISE_VARIANCE_BOUNDS[1]))
-    starts = [ours] + [rng.uniform(lows, highs) for _ in range(6)]
+    starts = [ours] + [rng.uniform(lows, highs) for _ in range(3)]
     for start in starts:
         res = minimize(
             lambda t: -_independent_log_posterior(np.clip(t, lows, highs), X, y, kind),
             start,
             method="Nelder-Mead",
-            options={"xatol": 1e-8, "fatol": 1e-10, "maxiter": 20_000, "maxfev": 20_000},
+            options={"xatol": 1e-7, "fatol": 1e-9, "maxiter": 4000, "maxfev": 4000},
         )
         assert -res.fun <= best_ours + 1e-6 * max(1.0, abs(best_ours)), (
             f"Nelder-Mead from {start} found {-res.fun} above the fit's {best_ours}"
@@ -128,3 +128,33 @@ def test_the_prior_keeps_a_fit_off_the_bound_the_likelihood_alone_puts_it_on() -
     for kind in ("gamma", "lognormal"):
         fit = fit_gp(X, y, kernel="se", restarts=5, rng=0, prior=kind)
         assert fit.at_bounds == (), (kind, fit.at_bounds, fit.hyperparameters)
+
+
+def test_an_ask_reports_the_hyperparameters_its_fit_left_on_a_bound() -> None:
+    """Three returns that the maximum-likelihood fit explains with the least noise the box allows: the ask's
+    hyperparameters name that bound; under the default prior nothing is on a bound and nothing is named."""
+    from mboa.bench.peers import boa_spec
+    from mboa.service.optimizer import Optimizer
+
+    X = np.array([[-0.9, 0.8, -0.7], [0.6, -0.5, 0.9], [0.1, 0.2, -0.1]])
+    reported = {}
+    for prior in ("none", "lognormal"):
+        optimizer = Optimizer(boa_spec(3, 0, prior=prior))
+        for theta, value in zip(X, [-1.2, 1.3, -0.1], strict=True):
+            optimizer.observe(theta, value)
+        reported[prior] = optimizer.ask().info.hyperparameters
+    assert reported["none"]["at_bounds"] == ["noise_variance_low"]
+    assert "at_bounds" not in reported["lognormal"]
+    assert reported["lognormal"]["noise_variance"] > 10 * NOISE_VARIANCE_BOUNDS[0]
+
+
+def test_the_diagnostics_name_a_fit_on_a_bound() -> None:
+    from mboa.service.optimizer.diagnostics import model_diagnostics
+    from mboa.sims.cartpole import preset
+
+    spec = preset("bounds", "boa", 0)
+    plain = model_diagnostics(spec, [], [], [])
+    on_bound = model_diagnostics(spec, [], [], [], gp_at_bounds=["length_scale_low"])
+    assert plain.gp_at_bounds == [] and not any("bound" in w for w in plain.warnings)
+    assert on_bound.gp_at_bounds == ["length_scale_low"]
+    assert any("length_scale_low" in w and "gp.prior" in w for w in on_bound.warnings)

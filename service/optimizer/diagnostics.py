@@ -243,6 +243,7 @@ def model_diagnostics(
     thetas: Sequence[np.ndarray] | None = None,
     *,
     folds: int = DEFAULT_FOLDS,
+    gp_at_bounds: Sequence[str] = (),
 ) -> ModelDiagnostics:
     """The diagnostics of a study's model: one-step errors, the correlation of m with the returns, beta.
 
@@ -259,6 +260,8 @@ def model_diagnostics(
         are reported, and the warning about a low beta looks at the whole stretch at the end.
     thetas
         The theta of each of ``episodes`` (same order), for :func:`held_out_returns`; None leaves it out.
+    gp_at_bounds
+        The hyperparameters the last acquisition ask's GP fit left on a bound (``GPFit.at_bounds``).
     """
     errors = one_step_errors(spec, episodes, folds=folds)
     held_out = None if thetas is None else held_out_returns(spec, episodes, thetas, folds=folds)
@@ -320,6 +323,13 @@ def model_diagnostics(
                 f"the model's predicted returns (median {middle:.4g}) lie far outside the realized returns "
                 f"(from {low:.4g} to {high:.4g}): its rollouts leave the states it was fitted on"
             )
+    if gp_at_bounds:
+        warnings.append(
+            "the GP fit of the last ask (eq. 15) sits on a bound of its box ("
+            + ", ".join(gp_at_bounds)
+            + "): the box limits the fit there, not the returns; gp.prior (lognormal by default, none for "
+            "the paper's maximum likelihood) keeps a fit inside unless the returns pull it out"
+        )
     reward_rmse = None
     if errors is not None and errors.reward_rmse is not None and np.isfinite(errors.reward_rmse):
         reward_rmse = errors.reward_rmse
@@ -336,5 +346,6 @@ def model_diagnostics(
         held_out_return_correlation=held_out_correlation,
         n_held_out_returns=0 if held_out is None else len(held_out[0]),
         beta_recent=betas[-BETA_RECENT:],
+        gp_at_bounds=list(gp_at_bounds),
         warnings=warnings,
     )

@@ -439,12 +439,6 @@ class _PairTerms:
         self.Kf = np.empty((n, n))
         self.Ky = np.empty((n, n))
 
-    def stacked(self) -> np.ndarray:
-        """The squared differences as one C-ordered (n, n) matrix per length scale, shape (p, n, n): what the
-        compiled fit (``gp_fit_kernel``) reads."""
-        n, p = self.n, self.n_length
-        return self.D2[None] if p == 1 else np.ascontiguousarray(self.D2.T.reshape(p, n, n))
-
     def signal_kernel(self, sf2: float, inv_l2: np.ndarray) -> np.ndarray:
         """``Kf = sf2 * exp(-0.5 * sum_k rho_k D2_k)`` (eq. 17 times sf2, ``rho_k = 1 / l_k^2``), in ``self.Kf``."""
         Kf = self.Kf
