@@ -236,6 +236,7 @@ VARIANTS = {
     "constant": ("mean", "constant"),
     "zero": ("mean", "zero"),
     "standardized": ("mean", "standardized"),
+    "worst": ("mean", "worst"),
     "gamma": ("prior", "gamma"),
     "lognormal": ("prior", "lognormal"),
     "noprior": ("prior", "none"),

@@ -440,25 +440,29 @@ class GPSpec(_Strict):
         "of the two. A behaviour kernel needs the trajectory of every episode and a stochastic policy "
         "(logistic, or linear_gaussian with noise_std > 0)",
     )
-    mean: Literal["standardized", "zero", "constant"] = Field(
-        default="standardized",
-        description="the GP's prior mean before the model. standardized (default): the GP is fitted to the "
-        "returns standardized (their mean taken out, divided by their standard deviation), so that BOA's prior "
-        "mean is the returns' mean and its kernel scaled by their spread, and BOA asks the same thetas when "
-        "every return is shifted by a constant or multiplied by a positive one; for MBOA beta of eq. 16 is "
-        "fitted as in the paper (against the zero mean) and the GP then fitted to the residuals y - beta * m "
-        "standardized likewise, so beta = 0 is this BOA. zero: the paper's raw zero mean, BOA's 0 and MBOA's "
+    mean: Literal["standardized", "worst", "zero", "constant"] = Field(
+        default="worst",
+        description="the GP's prior mean before the model. worst (default): the GP is fitted to the returns "
+        "less their worst (lowest) value, divided by their standard deviation, so that BOA's prior mean is the "
+        "worst return seen (a pessimistic mean: far from the data the GP expects no better, De Ath et al., "
+        "GECCO 2020) and its kernel is scaled by their spread, and BOA asks the same thetas when every return "
+        "is shifted by a constant or multiplied by a positive one; for MBOA beta of eq. 16 is fitted as in the "
+        "paper (against the zero mean) and the GP then fitted to the residuals y - beta * m so standardized, "
+        "so beta = 0 is this BOA. standardized: the same with the returns' (residuals') mean in place of the "
+        "worst, as Optuna's GPSampler and scikit-optimize standardize theirs. zero: the paper's raw zero "
+        "mean, BOA's 0 and MBOA's "
         "beta * m of eq. 14. constant: a constant c fitted with the other hyperparameters by the marginal "
         "likelihood of eq. 15 (its generalized least-squares value), so that BOA's prior mean is c and MBOA's "
         "c + beta * m",
     )
-    prior: Literal["lognormal", "gamma", "none"] = Field(
-        default="lognormal",
+    prior: Literal["gamma", "lognormal", "none"] = Field(
+        default="gamma",
         description="the prior on the hyperparameters whose log density is added to eq. 15 (a maximum a "
-        "posteriori fit, on the standardized scale): lognormal (default): the dimension-scaled log-normal "
-        "length-scale prior of Hvarfner et al. (ICML 2024, BoTorch's default) with BoTorch's log-normal noise "
-        "prior and Optuna's Gamma(2, 1) on the signal variance; gamma: Optuna GPSampler's gamma priors; none: "
-        "maximum likelihood, the paper's",
+        "posteriori fit, on the standardized scale): gamma (default): Optuna GPSampler's priors (a gamma-like "
+        "density on each inverse squared length scale, Gamma(2, 1) on the signal variance, Gamma(1.1, 30) on "
+        "the noise variance); lognormal: the dimension-scaled log-normal length-scale prior of Hvarfner et al. "
+        "(ICML 2024, BoTorch's default) with BoTorch's LogNormal(-4, 1) on the noise variance and Gamma(2, 1) "
+        "on the signal variance; none: maximum likelihood, the paper's",
     )
     fit: Literal["marginal_likelihood", "fixed"] = Field(
         default="marginal_likelihood",

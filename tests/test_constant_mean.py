@@ -242,13 +242,13 @@ def test_mboa_with_the_constant_mean_is_eq_12_to_16_with_c_and_beta_fitted_toget
     assert suggestion.info.predicted_sd == pytest.approx(sd[0], rel=1e-7)
 
 
-def test_the_standardized_mean_is_the_default_and_changes_nothing():
-    """gp.mean defaults to standardized, and a study that says so asks exactly what one that does not say it
-    asks; the paper's zero mean is asked for by name."""
-    assert preset().gp.mean == "standardized"
+def test_the_worst_mean_and_gamma_prior_are_the_default_and_change_nothing():
+    """gp.mean defaults to worst and gp.prior to gamma, and a study that says so asks exactly what one that
+    does not say it asks; the paper's zero mean is asked for by name."""
+    assert preset().gp.mean == "worst" and preset().gp.prior == "gamma"
     assert preset(gp={"mean": "zero"}).gp.mean == "zero"
     said = Optimizer(
-        preset(name="c", algorithm="boa", gp={"mean": "standardized"}, acquisition={"budget": 60})
+        preset(name="c", algorithm="boa", gp={"mean": "worst", "prior": "gamma"}, acquisition={"budget": 60})
     )
     unsaid = Optimizer(preset(name="c", algorithm="boa", acquisition={"budget": 60}))
     for optimizer in (said, unsaid):

@@ -109,22 +109,32 @@ def test_episodes_from_one_start_state_get_the_papers_fit() -> None:
         assert at >= log_marginal_likelihood(data.X, data.y, data.m_observed, hp, other) - 1e-9
 
 
-def test_the_standardized_mean_fits_beta_as_the_paper_and_the_gp_to_the_standardized_residual() -> None:
-    """gp.mean standardized (the default): beta is the paper's fit's (the same episodes, eq. 16 against the
-    own first states), the prior mean's constant is the residual's mean, and the kernel maximizes eq. 15 plus
-    the log prior for the residual standardized (no start of an independent fit finds more)."""
+@pytest.mark.parametrize(
+    "gp, offset",
+    [({}, np.min), ({"mean": "standardized", "prior": "lognormal"}, np.mean)],
+    ids=["default-worst-gamma", "standardized-lognormal"],
+)
+def test_the_standardized_means_fit_beta_as_the_paper_and_the_gp_to_the_standardized_residual(
+    gp, offset
+) -> None:
+    """gp.mean worst (the default) and standardized: beta is the paper's fit's (the same episodes, eq. 16
+    against the own first states), the prior mean's constant is the residual's worst value (its mean), and the
+    kernel maximizes eq. 15 plus the log prior for the residual standardized (no start of an independent fit
+    finds more)."""
     from mboa.service.optimizer.gp import _hp_to_theta
     from mboa.service.optimizer.prior import log_prior
 
     for seed in SEEDS[:4]:
         paper = told(seed).data_version()
-        data = told(seed, gp={}).data_version()
+        data = told(seed, gp=gp).data_version()
+        prior = StudySpec.model_validate({**json.loads(PENDULUM_SPEC.read_text()), "gp": gp}).gp.prior
         np.testing.assert_array_equal(data.y, paper.y)
         assert data.fit.beta == pytest.approx(paper.fit.beta, abs=1e-9)
         residual = data.y - data.fit.beta * data.m_observed
-        assert data.fit.constant == pytest.approx(np.mean(residual), abs=1e-12)
+        c = offset(residual)
+        assert data.fit.constant == pytest.approx(c, abs=1e-12)
         s = np.std(residual)
-        standardized = (residual - np.mean(residual)) / s
+        standardized = (residual - c) / s
         hp = data.fit.hyperparameters
         ours = log_marginal_likelihood(
             data.X,
@@ -134,9 +144,9 @@ def test_the_standardized_mean_fits_beta_as_the_paper_and_the_gp_to_the_standard
             0.0,
         )
         theta = np.log([hp.signal_variance / s**2, *hp.length_scales, hp.noise_variance / s**2])
-        ours += log_prior(theta, "lognormal", data.X.shape[1])[0]
+        ours += log_prior(theta, prior, data.X.shape[1])[0]
         independent = fit_gp(
-            data.X, standardized, None, restarts=8, rng=np.random.default_rng(2), prior="lognormal"
+            data.X, standardized, None, restarts=8, rng=np.random.default_rng(2), prior=prior
         )
         theirs = independent.log_marginal_likelihood + independent.log_prior
         assert ours >= theirs - 1e-2, (seed, ours, theirs)

@@ -1,4 +1,4 @@
-"""The optimizer does not depend on the returns' units (gp.mean "standardized", the default).
+"""The optimizer does not depend on the returns' units (gp.mean "worst", the default, and "standardized").
 
 BOA: adding a constant to every return, or multiplying every return by a positive constant, leaves the
 sequence of asked thetas the same. MBOA: multiplying every reward by a positive constant (and the spec's
@@ -55,9 +55,10 @@ def boa_thetas(
 
 
 @pytest.mark.parametrize("shift, factor", [(3.86, 1.0), (-1e4, 1.0), (0.0, 1e-3), (0.0, 37.0), (250.0, 0.2)])
-def test_boa_asks_the_same_thetas_in_any_units_of_the_return(shift: float, factor: float) -> None:
-    plain = boa_thetas(0.0, 1.0, seed=5)
-    other = boa_thetas(shift, factor, seed=5)
+@pytest.mark.parametrize("mean", ["worst", "standardized"])
+def test_boa_asks_the_same_thetas_in_any_units_of_the_return(shift: float, factor: float, mean: str) -> None:
+    plain = boa_thetas(0.0, 1.0, seed=5, gp={"mean": mean})
+    other = boa_thetas(shift, factor, seed=5, gp={"mean": mean})
     np.testing.assert_allclose(other, plain, rtol=0, atol=1e-9, err_msg=f"shift {shift}, factor {factor}")
 
 

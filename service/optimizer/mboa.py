@@ -151,20 +151,36 @@ def polish_budget(spec: StudySpec) -> int:
     return max(budget, spec.n_params + 1)
 
 
+#: The gp.mean values that standardize the returns (or MBOA's residuals): divided by their spread, with
+#: their worst value ("worst", the default) or their mean ("standardized") taken out as the GP's prior mean.
+#: Why the worst by default: on the development half of the regret suite (bench/functions.py) the worst
+#: return as BOA's prior mean (De Ath, Fieldsend & Everson, "What do you mean? The role of the mean function
+#: in Bayesian optimisation", GECCO 2020: a pessimistic mean keeps EI near the data, which pays in higher
+#: dimensions) beat the returns' mean on Hartmann-6, Styblinski-Tang-4 and Rosenbrock-4 and lost on Branin
+#: and Levy-8 (docs/results/peers_suite.md, its development table).
+STANDARDIZED_MEANS = ("standardized", "worst")
+
+
+def standardized_offset(values: np.ndarray, mean: str) -> float:
+    """The prior mean of a standardized gp.mean: the values' mean, or their minimum for "worst"."""
+    return float(np.min(values) if mean == "worst" else np.mean(values))
+
+
 def return_units(returns: np.ndarray, mean: str, model_based: bool) -> tuple[float, float]:
     """``(offset, scale)``: the GP sees (return - offset) / scale.
 
-    BOA with gp.mean "standardized": the returns' mean and standard deviation (1 where they are all equal),
-    so that the GP's data are the standardized returns, the same numbers (up to rounding) whatever constant
-    is added to every return or positive constant multiplies them. Otherwise offset 0 and one positive scale
+    BOA with gp.mean "worst" or "standardized": the returns' worst value or mean, and their standard
+    deviation (1 where they are all equal), so that the GP's data are the standardized returns, the same
+    numbers (up to rounding) whatever constant is added to every return or positive constant multiplies them.
+    Otherwise offset 0 and one positive scale
     that puts the returns on an O(1) scale and changes no posterior: their root mean square, or with gp.mean
     "constant" (whose c takes their level) the root mean square about their mean. MBOA keeps offset 0
     whatever the mean, because beta of eq. 16 is fitted against the zero mean (``_standardized_fit``), and
     m(D, theta) is divided by the same scale.
     """
     y = np.asarray(returns, dtype=float)
-    if mean == "standardized" and not model_based:
-        offset, spread = float(np.mean(y)), float(np.std(y))
+    if mean in STANDARDIZED_MEANS and not model_based:
+        offset, spread = standardized_offset(y, mean), float(np.std(y))
         return offset, spread if spread > 1e-12 * float(np.max(np.abs(y))) else 1.0
     spread = y - np.mean(y) if mean == "constant" else y
     return 0.0, float(np.sqrt(np.mean(spread**2))) or float(np.sqrt(np.mean(y**2))) or 1.0
@@ -326,8 +342,8 @@ class DataVersion:
     """Steps 1-4 for one set of completed trials: what every ask at this data version shares.
 
     ``X`` and ``y`` are the completed thetas and returns, ``y`` as (return - ``offset``) / ``scale``
-    (:func:`return_units`: for BOA with gp.mean "standardized" the returns standardized, else divided by one
-    positive constant that puts them on an O(1) scale and changes no posterior). ``model_mean`` is the
+    (:func:`return_units`: for BOA with gp.mean "worst" or "standardized" the returns standardized, else divided by
+    one positive constant that puts them on an O(1) scale and changes no posterior). ``model_mean`` is the
     memoized m(D, theta) / scale of eq. 11 (None for BOA or with no trajectory), ``m_observed`` its values at
     ``X``, ``fit`` the GP of eq. 15-16 and ``posterior`` eq. 12-13 on the completed trials only. ``timings``
     holds the time it took to build (model fit, model rollouts at ``X``, GP fit).
@@ -957,8 +973,8 @@ class Optimizer:
                     return fit_behaviour_gp(divergences, X, residual, prior_mean, **common)
                 return fit_gp(X, residual, prior_mean, prior=prior, **common)
 
-        if gp.mean == "standardized":
-            return self._standardized_fit(fit, y, m, m_own_start, gp.prior, gp.fit == "fixed")
+        if gp.mean in STANDARDIZED_MEANS:
+            return self._standardized_fit(fit, y, m, m_own_start, gp.prior, gp.fit == "fixed", gp.mean)
         if m is None or m_own_start is None or np.array_equal(m, m_own_start):
             return fit(m, y, gp.prior)
         beta_fit = fit(m_own_start, y, gp.prior)  # eq. 16 against each episode's own first state
@@ -973,20 +989,22 @@ class Optimizer:
         m_own_start: np.ndarray | None,
         prior: str,
         fixed: bool,
+        mean: str = "standardized",
     ) -> GPFit:
-        """Step 3 with gp.mean "standardized": beta of eq. 16 as in the paper, then the GP of the residual
-        standardized.
+        """Step 3 with gp.mean "worst" or "standardized": beta of eq. 16 as in the paper, then the GP of the
+        residual standardized.
 
         MBOA: beta is eq. 16 (profiled, clipped to [0, 1]) in the paper's fit, the hyperparameters maximizing
         eq. 15 under the zero mean (against ``m_own_start`` where the episodes start from different states,
         :meth:`_fit_gp`). Against the zero mean, beta is identified even where every trial returned alike
         (mountain car's timeouts); with a free constant it is not (docs/results/constant_mean.md). Then the
-        residual r = y - beta * m is standardized, its mean c taken out and divided by its standard deviation
-        s, and the hyperparameters fitted to it under ``prior`` (prior.py, written for that scale) with the
+        residual r = y - beta * m is standardized, c taken out (its minimum for "worst", its mean for
+        "standardized", :func:`standardized_offset`) and divided by its standard deviation s, and the
+        hyperparameters fitted to it under ``prior`` (prior.py, written for that scale) with the
         zero mean; mapped back, the prior mean is c + beta * m and the kernel's variances are times s^2. With
         beta = 0 (a model that predicts nothing, or BOA, whose returns the data version has standardized
-        already, so that c = 0 and s = 1 up to rounding) this is BOA on standardized returns, as Optuna's
-        GPSampler and scikit-optimize fit theirs. Fixed hyperparameters (``fixed``) stay as given, in return
+        already, so that c = 0 and s = 1 up to rounding) this is BOA on standardized returns.
+        Fixed hyperparameters (``fixed``) stay as given, in return
         units, and only c is taken out.
         """
         beta, clipped = 0.0, False
@@ -995,7 +1013,7 @@ class Optimizer:
             beta_fit = fit(reference, y)  # eq. 15-16, the paper's zero mean and maximum likelihood
             beta, clipped = beta_fit.beta, beta_fit.beta_clipped
         residual = y if m is None else y - beta * m
-        c = float(np.mean(residual))
+        c = standardized_offset(residual, mean)
         spread = float(np.std(residual))
         s = spread if spread > 1e-12 * float(np.max(np.abs(residual))) else 1.0
         if fixed:
