@@ -233,6 +233,8 @@ class SkoptMethod:
 #: the gp section.
 VARIANTS = {
     "se_ard": ("kernel", "se_ard"),
+    "matern52": ("kernel", "matern52"),
+    "matern52_ard": ("kernel", "matern52_ard"),
     "constant": ("mean", "constant"),
     "zero": ("mean", "zero"),
     "standardized": ("mean", "standardized"),

@@ -422,17 +422,23 @@ class ModelSpec(_Strict):
 
 
 class GPSpec(_Strict):
-    """The Gaussian process over returns: the ``se`` kernel of eq. 17 (one length scale) or ``se_ard``.
+    """The Gaussian process over returns: the ``se`` kernel of eq. 17 (one length scale) or ``se_ard``, the
+    Matern 5/2 kernel (``matern52``, ``matern52_ard``), or the behaviour kernel, alone or times an se one.
 
     ``fit="marginal_likelihood"`` (default) fits signal variance, length scale(s) and noise by eq. 15 with
     ``restarts`` starting points (by default fewer as the trials grow: mboa.gp_restarts); ``fit="fixed"``
     uses the values given here (variances in return units squared).
     """
 
-    kernel: Literal["se", "se_ard", "behaviour", "se*behaviour", "se_ard*behaviour"] = Field(
+    kernel: Literal[
+        "se", "se_ard", "matern52", "matern52_ard", "behaviour", "se*behaviour", "se_ard*behaviour"
+    ] = Field(
         default="se",
         description="se (default): the squared-exponential kernel of eq. 17 with one length scale l, k(a, b) "
-        "= signal_variance * exp(-|a - b|^2 / (2 l^2)); se_ard: one length scale per parameter; behaviour: "
+        "= signal_variance * exp(-|a - b|^2 / (2 l^2)); se_ard: one length scale per parameter; matern52: the "
+        "Matern kernel of smoothness 5/2, k(a, b) = signal_variance * (1 + s + s^2 / 3) exp(-s) with s = "
+        "sqrt(5) |a - b| / l (not in the paper; Optuna's GPSampler's kernel); matern52_ard: one l per parameter; "
+        "behaviour: "
         "the behaviour-based kernel of Wilson, Fern & Tadepalli (JMLR 2014), k(a, b) = signal_variance * "
         "exp(-behaviour_scale * D(a, b) / D0), D the symmetrized Kullback-Leibler divergence of the two "
         "policies' trajectory distributions estimated from every stored trajectory by importance sampling (D0: "
@@ -485,7 +491,7 @@ class GPSpec(_Strict):
     length_scale: PositiveFloat | tuple[PositiveFloat, ...] | None = Field(
         default=None,
         description="fit='fixed' only: the length scale in units of theta (the search box is 2 wide per "
-        "parameter); se takes one, se_ard one per parameter or one for all",
+        "parameter); se and matern52 take one, se_ard and matern52_ard one per parameter or one for all",
     )
     noise_variance: PositiveFloat | None = Field(
         default=None,
@@ -651,23 +657,24 @@ class StudySpec(_Strict):
         if self.model is not None and self.max_episode_steps is not None:
             raise ValueError("max_episode_steps: a study with a model section is bounded by model.horizon")
         if (
-            self.gp.parameter_kernel == "se"
+            self.gp.parameter_kernel in ("se", "matern52")
             and isinstance(self.gp.length_scale, tuple)
             and len(self.gp.length_scale) != 1
         ):
-            raise ValueError("gp.length_scale: the se kernel has one length scale")
+            raise ValueError(f"gp.length_scale: the {self.gp.parameter_kernel} kernel has one length scale")
         if self.gp.uses_behaviour and self.policy.family == "linear_gaussian" and self.policy.noise_std == 0:
             raise ValueError(
                 "gp.kernel: the behaviour kernel compares policies by their action probabilities and needs a "
                 "stochastic policy: set policy.noise_std > 0 or use the se kernel"
             )
         if (
-            self.gp.parameter_kernel == "se_ard"
+            self.gp.parameter_kernel in ("se_ard", "matern52_ard")
             and isinstance(self.gp.length_scale, tuple)
             and len(self.gp.length_scale) != self.policy.n_params
         ):
             raise ValueError(
-                f"gp.length_scale: se_ard needs one length scale per parameter ({self.policy.n_params})"
+                f"gp.length_scale: {self.gp.parameter_kernel} needs one length scale per parameter "
+                f"({self.policy.n_params})"
             )
         if self.model is not None:
             state_size, action_size = self.policy.observation_size, self.policy.action_size

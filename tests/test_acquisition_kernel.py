@@ -25,14 +25,16 @@ def test_erfcx_ndtr_and_log_h_match_scipy_and_the_numpy_form() -> None:
 
 @pytest.mark.parametrize("case", range(24))
 def test_the_compiled_acquisition_is_the_posterior_s_expected_improvement(case: int) -> None:
-    """Random posteriors (both kernels, with and without a prior mean and a constant), points anywhere,
-    at and next to the training inputs (variance near or at 0) and far from them (log EI far below -100)."""
+    """Random posteriors (se and Matern 5/2, isotropic and ARD, with and without a prior mean and a
+    constant), points anywhere, at and next to the training inputs (variance near or at 0) and far from them
+    (log EI far below -100)."""
     rng = np.random.default_rng(case)
     n, d = int(rng.integers(1, 60)), int(rng.integers(1, 7))
     X = rng.uniform(-1, 1, (n, d))
     y = np.sin(3 * X).sum(axis=1)
     lengths = rng.uniform(0.1, 2.0, 1 if case % 2 else d)
-    hp = Hyperparameters(float(rng.uniform(0.1, 3.0)), lengths, float(10 ** rng.uniform(-6, -1)))
+    family = "matern52" if case % 5 in (1, 2) else "se"
+    hp = Hyperparameters(float(rng.uniform(0.1, 3.0)), lengths, float(10 ** rng.uniform(-6, -1)), family)
     m = y + 0.3 * rng.standard_normal(n) if case % 3 else None
     beta = float(rng.uniform(0, 1)) if m is not None else 0.0
     posterior = GPPosterior(X, y, m, hp, beta, constant=float(rng.normal()) if case % 4 == 0 else 0.0)

@@ -12,7 +12,7 @@ from scipy.optimize import minimize
 from scipy.stats import multivariate_normal
 from sklearn.exceptions import ConvergenceWarning
 from sklearn.gaussian_process import GaussianProcessRegressor
-from sklearn.gaussian_process.kernels import RBF, WhiteKernel
+from sklearn.gaussian_process.kernels import RBF, Matern, WhiteKernel
 from sklearn.gaussian_process.kernels import ConstantKernel as C
 
 from mboa.service.optimizer.gp import (
@@ -30,9 +30,9 @@ from mboa.service.optimizer.gp import (
     _PairTerms,
     fit_gp,
     fixed_gp_fit,
+    kernel_matrix,
     log_marginal_likelihood,
     profiled_beta,
-    se_kernel,
 )
 from mboa.service.optimizer.prior import log_prior
 
@@ -50,7 +50,7 @@ def _model_mean(X: np.ndarray) -> np.ndarray:
 
 
 def _ky(X: np.ndarray, hp: Hyperparameters) -> np.ndarray:
-    return se_kernel(X, X, hp) + hp.noise_variance * np.eye(len(X))
+    return kernel_matrix(X, X, hp) + hp.noise_variance * np.eye(len(X))
 
 
 def _sample_gp(X: np.ndarray, hp: Hyperparameters, rng: np.random.Generator) -> np.ndarray:
@@ -61,7 +61,8 @@ def _sample_gp(X: np.ndarray, hp: Hyperparameters, rng: np.random.Generator) -> 
 
 def _sklearn_fixed(hp: Hyperparameters, X: np.ndarray, y: np.ndarray) -> GaussianProcessRegressor:
     ls = float(hp.length_scales[0]) if hp.length_scales.size == 1 else hp.length_scales.copy()
-    kernel = C(hp.signal_variance, "fixed") * RBF(ls, "fixed")
+    shape = RBF(ls, "fixed") if hp.family == "se" else Matern(ls, "fixed", nu=2.5)
+    kernel = C(hp.signal_variance, "fixed") * shape
     return GaussianProcessRegressor(
         kernel=kernel, alpha=hp.noise_variance, optimizer=None, normalize_y=False
     ).fit(X, y)
@@ -69,25 +70,45 @@ def _sklearn_fixed(hp: Hyperparameters, X: np.ndarray, y: np.ndarray) -> Gaussia
 
 HP_SE = Hyperparameters(1.7, np.array([0.45]), 0.02)
 HP_ARD = Hyperparameters(0.8, np.array([0.3, 0.9, 1.6]), 0.005)
+HP_M52 = Hyperparameters(1.3, np.array([0.6]), 0.01, "matern52")
+HP_M52_ARD = Hyperparameters(0.9, np.array([0.4, 1.1, 2.0]), 0.003, "matern52")
+ALL_HP = [HP_SE, HP_ARD, HP_M52, HP_M52_ARD]
+ALL_IDS = ["se", "se_ard", "matern52", "matern52_ard"]
+HP_OF = dict(zip(ALL_IDS, ALL_HP, strict=True))
 
 
 # --- kernel ------------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("hp", [HP_SE, HP_ARD], ids=["se", "se_ard"])
-def test_se_kernel_matches_eq17_and_sklearn(hp: Hyperparameters) -> None:
+def test_kernel_matrix_matches_eq17_and_sklearn(hp: Hyperparameters) -> None:
     rng = np.random.default_rng(1)
     XA, XB = rng.uniform(-1, 1, (7, 3)), rng.uniform(-1, 1, (5, 3))
-    K = se_kernel(XA, XB, hp)
+    K = kernel_matrix(XA, XB, hp)
     diff = (XA[:, None, :] - XB[None, :, :]) / hp.length_scales
     expected = hp.signal_variance * np.exp(-0.5 * np.sum(diff**2, axis=-1))
-    np.testing.assert_allclose(K, expected, rtol=1e-13, err_msg="se_kernel differs from eq. 17 times sf2")
+    np.testing.assert_allclose(K, expected, rtol=1e-13, err_msg="kernel_matrix differs from eq. 17 times sf2")
     ls = float(hp.length_scales[0]) if hp.length_scales.size == 1 else hp.length_scales
     np.testing.assert_allclose(
-        K, (C(hp.signal_variance) * RBF(ls))(XA, XB), rtol=1e-12, err_msg="se_kernel differs from sklearn"
+        K, (C(hp.signal_variance) * RBF(ls))(XA, XB), rtol=1e-12, err_msg="kernel_matrix differs from sklearn"
     )
     if hp.length_scales.size == 1:
         rho = hp.rho[0]
         sq = np.sum((XA[:, None, :] - XB[None, :, :]) ** 2, axis=-1)
         np.testing.assert_allclose(K, hp.signal_variance * np.exp(-0.5 * rho * sq), rtol=1e-13)
+
+
+@pytest.mark.parametrize("hp", [HP_M52, HP_M52_ARD], ids=["matern52", "matern52_ard"])
+def test_matern52_kernel_matches_its_closed_form_and_sklearn(hp: Hyperparameters) -> None:
+    """k = sf2 (1 + s + s^2 / 3) exp(-s), s = sqrt(5) |a - b| / l (Rasmussen & Williams eq. 4.17), and
+    scikit-learn's Matern(nu=2.5) times sf2; k(x, x) = sf2 exactly."""
+    rng = np.random.default_rng(2)
+    XA, XB = rng.uniform(-1, 1, (7, 3)), rng.uniform(-1, 1, (5, 3))
+    K = kernel_matrix(XA, XB, hp)
+    s = np.sqrt(5.0) * np.sqrt(np.sum(((XA[:, None, :] - XB[None, :, :]) / hp.length_scales) ** 2, axis=-1))
+    np.testing.assert_allclose(K, hp.signal_variance * (1 + s + s**2 / 3) * np.exp(-s), rtol=1e-13)
+    ls = float(hp.length_scales[0]) if hp.length_scales.size == 1 else hp.length_scales
+    np.testing.assert_allclose(K, (C(hp.signal_variance) * Matern(ls, nu=2.5))(XA, XB), rtol=1e-12)
+    assert np.all(np.diag(kernel_matrix(XA, XA, hp)) == hp.signal_variance)
+    assert hp.kernel == ("matern52" if hp.length_scales.size == 1 else "matern52_ard")
 
 
 def test_hyperparameters_validate_and_freeze_length_scales() -> None:
@@ -99,10 +120,13 @@ def test_hyperparameters_validate_and_freeze_length_scales() -> None:
         Hyperparameters(1.0, np.array([-1.0]), 0.1)
     with pytest.raises(ValueError, match="signal_variance"):
         Hyperparameters(0.0, np.array([1.0]), 0.1)
+    with pytest.raises(ValueError, match="kernel family"):
+        Hyperparameters(1.0, np.array([1.0]), 0.1, "matern32")
+    assert Hyperparameters(1.0, [1.0], 0.1, "matern52") != Hyperparameters(1.0, [1.0], 0.1)
 
 
 # --- posterior (eq. 12-13) ---------------------------------------------------------------------------------
-@pytest.mark.parametrize("hp", [HP_SE, HP_ARD], ids=["se", "se_ard"])
+@pytest.mark.parametrize("hp", ALL_HP, ids=ALL_IDS)
 def test_posterior_matches_sklearn_with_fixed_kernel(hp: Hyperparameters) -> None:
     X, y = _data(30, 3, seed=2)
     X_new = np.random.default_rng(3).uniform(-1, 1, (40, 3))
@@ -116,7 +140,7 @@ def test_posterior_matches_sklearn_with_fixed_kernel(hp: Hyperparameters) -> Non
     )
 
 
-@pytest.mark.parametrize("hp", [HP_SE, HP_ARD], ids=["se", "se_ard"])
+@pytest.mark.parametrize("hp", ALL_HP, ids=ALL_IDS)
 def test_posterior_with_prior_mean_matches_sklearn_on_residuals(hp: Hyperparameters) -> None:
     X, y = _data(30, 3, seed=4)
     X_new = np.random.default_rng(5).uniform(-1, 1, (40, 3))
@@ -152,7 +176,7 @@ def test_posterior_requires_prior_mean_at_new_points_when_beta_nonzero() -> None
 
 
 # --- likelihood (eq. 15) -----------------------------------------------------------------------------------
-@pytest.mark.parametrize("hp", [HP_SE, HP_ARD], ids=["se", "se_ard"])
+@pytest.mark.parametrize("hp", ALL_HP, ids=ALL_IDS)
 @pytest.mark.parametrize("beta", [0.0, 0.6])
 def test_log_marginal_likelihood_equals_multivariate_normal_logpdf(hp: Hyperparameters, beta: float) -> None:
     X, y = _data(25, 3, seed=8)
@@ -162,7 +186,7 @@ def test_log_marginal_likelihood_equals_multivariate_normal_logpdf(hp: Hyperpara
     assert got == pytest.approx(ref, rel=1e-10), f"eq. 15 = {got}, N(beta m, K + noise I).logpdf = {ref}"
 
 
-@pytest.mark.parametrize("hp", [HP_SE, HP_ARD], ids=["se", "se_ard"])
+@pytest.mark.parametrize("hp", ALL_HP, ids=ALL_IDS)
 def test_log_marginal_likelihood_equals_sklearn_for_zero_mean(hp: Hyperparameters) -> None:
     X, y = _data(25, 3, seed=9)
     got = log_marginal_likelihood(X, y, None, hp, 0.0)
@@ -184,14 +208,14 @@ def _fd_grad(theta: np.ndarray, *args, h: float = 1e-6) -> np.ndarray:
 
 
 @pytest.mark.parametrize("prior", ["none", "gamma", "lognormal"])
-@pytest.mark.parametrize("kernel", ["se", "se_ard"])
+@pytest.mark.parametrize("kernel", ALL_IDS)
 @pytest.mark.parametrize("mean_case", ["boa", "interior_beta", "clipped_beta"])
 def test_analytic_gradient_matches_finite_differences(kernel: str, mean_case: str, prior: str) -> None:
     X, y = _data(20, 3, seed=10)
     m = {"boa": None, "interior_beta": 0.5 * _model_mean(X), "clipped_beta": -_model_mean(X)}[mean_case]
     if mean_case == "interior_beta":
         y = y + 0.4 * m
-    hp = HP_SE if kernel == "se" else HP_ARD
+    hp = HP_OF[kernel]
     theta = _hp_to_theta(hp)
     terms = _PairTerms(X, kernel)
     args = (terms, y, m, False, prior, X.shape[1])
@@ -371,7 +395,7 @@ def test_fit_gp_clips_beta() -> None:
 
 
 # --- fitting (max of eq. 15) -------------------------------------------------------------------------------
-@pytest.mark.parametrize("kernel", ["se", "se_ard"])
+@pytest.mark.parametrize("kernel", ALL_IDS)
 def test_fit_gp_is_at_least_as_good_as_sklearn(kernel: str) -> None:
     rng = np.random.default_rng(15)
     d = 3
@@ -379,17 +403,23 @@ def test_fit_gp_is_at_least_as_good_as_sklearn(kernel: str) -> None:
     y = _sample_gp(X, Hyperparameters(1.5, np.array([0.5, 0.8, 1.2]), 0.01), rng)
     fit = fit_gp(X, y, kernel=kernel, restarts=5, rng=1)
 
-    ls0 = 1.0 if kernel == "se" else np.ones(d)
-    sk_kernel = C(1.0, SIGNAL_VARIANCE_BOUNDS) * RBF(ls0, LENGTH_SCALE_BOUNDS) + WhiteKernel(
-        0.1, NOISE_VARIANCE_BOUNDS
+    ls0 = np.ones(d) if kernel.endswith("_ard") else 1.0
+    shape = (
+        RBF(ls0, LENGTH_SCALE_BOUNDS) if kernel.startswith("se") else Matern(ls0, LENGTH_SCALE_BOUNDS, nu=2.5)
     )
+    sk_kernel = C(1.0, SIGNAL_VARIANCE_BOUNDS) * shape + WhiteKernel(0.1, NOISE_VARIANCE_BOUNDS)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
         sk = GaussianProcessRegressor(
             kernel=sk_kernel, alpha=0.0, n_restarts_optimizer=4, normalize_y=False, random_state=0
         ).fit(X, y)
     k = sk.kernel_
-    sk_hp = Hyperparameters(k.k1.k1.constant_value, np.atleast_1d(k.k1.k2.length_scale), k.k2.noise_level)
+    sk_hp = Hyperparameters(
+        k.k1.k1.constant_value,
+        np.atleast_1d(k.k1.k2.length_scale),
+        k.k2.noise_level,
+        "se" if kernel.startswith("se") else "matern52",
+    )
     sk_lml = log_marginal_likelihood(X, y, None, sk_hp, 0.0)
     assert sk_lml == pytest.approx(sk.log_marginal_likelihood_value_, rel=1e-8), "LML conventions differ"
     assert fit.log_marginal_likelihood >= sk_lml - 1e-6, (
@@ -399,6 +429,7 @@ def test_fit_gp_is_at_least_as_good_as_sklearn(kernel: str) -> None:
         log_marginal_likelihood(X, y, None, fit.hyperparameters, 0.0), rel=1e-12
     ), "GPFit.log_marginal_likelihood is not eq. 15 at the fitted hyperparameters"
     assert fit.beta == 0.0 and not fit.beta_clipped, "BOA fit must have beta = 0"
+    assert fit.hyperparameters.kernel == kernel
 
 
 def test_fit_gp_recovers_known_length_scale() -> None:

@@ -4,11 +4,11 @@ posterior of eq. 12-13 and (log) expected improvement of eq. 5-6 at each point.
 An ask evaluates its acquisition some 40 times (DIRECT's iterations, then the polish's gradients), each time
 at a few to a few dozen points. As numpy calls (``GPPosterior.predict``, then
 ``acquisition.log_expected_improvement``) one evaluation was 80-100 us of fixed cost, more than its
-arithmetic: about a third of a BOA ask at 25 trials. Here it is one loop per point: the kernel row k(x, X)
-of eq. 17, the mean ``c + beta m(x) + k(x, X) alpha``, the variance ``sf2 - |L^-1 k(X, x)|^2`` (clipped at
-0), and the value of :mod:`acquisition`'s stable log EI (the same three regimes of z; the normal cdf and
-the scaled complementary error function written here on libm's erf and erfc, as cephes writes them, since
-a compiled function that called scipy's could not be cached), or EI itself.
+arithmetic: about a third of a BOA ask at 25 trials. Here it is one loop per point: the kernel row k(x, X) of
+eq. 17 (or of the Matern 5/2 kernel, gp.profile), the mean ``c + beta m(x) + k(x, X) alpha``, the variance
+``sf2 - |L^-1 k(X, x)|^2`` (clipped at 0), and the value of :mod:`acquisition`'s stable log EI (the same three
+regimes of z; the normal cdf and the scaled complementary error function written here on libm's erf and erfc,
+as cephes writes them, since a compiled function that called scipy's could not be cached), or EI itself.
 
 ``acquisition.log_expected_improvement`` and ``GPPosterior.predict`` stay the reference:
 tests/test_acquisition_kernel.py checks this against them. Pure computation; compiled on first use and
@@ -29,6 +29,7 @@ _LOG_SQRT_HALF_PI = 0.5 * math.log(0.5 * math.pi)
 _SQRT_HALF = math.sqrt(0.5)
 _SQRT_2PI = math.sqrt(2.0 * math.pi)
 _LOG_2 = math.log(2.0)
+_SQRT5 = math.sqrt(5.0)
 _INV_SQRT_PI = 1.0 / math.sqrt(math.pi)
 #: erfcx(x) = exp(x^2) erfc(x) below this x; above it erfc underflows and the asymptotic series is used.
 _ERFCX_SERIES = 26.0
@@ -90,9 +91,12 @@ def _log_h(z):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})  # sums vectorize; NaN and inf kept
-def _posterior(points, X_scaled, inv_length, sf2, L, alpha, constant, beta, m_points):  # pragma: no cover
+def _posterior(
+    points, X_scaled, inv_length, sf2, L, alpha, constant, beta, m_points, matern
+):  # pragma: no cover
     """Mean (eq. 12) and latent variance (eq. 13, clipped at 0) at each row of ``points``, with training
-    inputs ``X_scaled = X / length_scales``, L the factor of K + noise I, alpha = (K + noise I)^-1 (y - c - beta m)."""
+    inputs ``X_scaled = X / length_scales``, L the factor of K + noise I, alpha = (K + noise I)^-1 (y - c - beta m);
+    the kernel eq. 17's, or Matern 5/2's where ``matern``."""
     q, d = points.shape
     n = X_scaled.shape[0]
     mean = np.empty(q)
@@ -109,7 +113,11 @@ def _posterior(points, X_scaled, inv_length, sf2, L, alpha, constant, beta, m_po
             for a in range(d):
                 diff = scaled[a] - X_scaled[i, a]
                 sq += diff * diff
-            k[i] = sf2 * math.exp(-0.5 * sq)  # eq. 17
+            if matern:  # gp.profile, Matern 5/2
+                s = _SQRT5 * math.sqrt(sq)
+                k[i] = sf2 * (1.0 + s + s * s / 3.0) * math.exp(-s)
+            else:
+                k[i] = sf2 * math.exp(-0.5 * sq)  # eq. 17
             total += k[i] * alpha[i]  # eq. 12
         tail = 0.0
         for i in range(n):  # v = L^-1 k(X, x)
@@ -125,10 +133,10 @@ def _posterior(points, X_scaled, inv_length, sf2, L, alpha, constant, beta, m_po
 
 @numba.njit(cache=True, nogil=True)
 def _minus_acquisition(
-    points, X_scaled, inv_length, sf2, L, alpha, constant, beta, m_points, best, log_form
+    points, X_scaled, inv_length, sf2, L, alpha, constant, beta, m_points, best, log_form, matern
 ):  # pragma: no cover - compiled
     """Minus (log) EI (eq. 5-6) at each row of ``points`` under the posterior of :func:`_posterior`."""
-    mean, var = _posterior(points, X_scaled, inv_length, sf2, L, alpha, constant, beta, m_points)
+    mean, var = _posterior(points, X_scaled, inv_length, sf2, L, alpha, constant, beta, m_points, matern)
     out = np.empty(len(mean))
     for j in range(len(mean)):
         diff = mean[j] - best
@@ -168,6 +176,7 @@ def minus_acquisition(
         m,
         float(best),
         bool(log_form),
+        posterior.hp.family == "matern52",
     )
 
 

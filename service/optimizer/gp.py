@@ -5,7 +5,11 @@ What this module holds:
 - the squared-exponential kernel of eq. 17, ``k(a, b) = sf2 * exp(-0.5 * rho * |a - b|^2)`` with
   ``rho = 1 / length**2`` and a signal variance ``sf2`` (the paper's kernel has ``sf2 = 1`` and a hand-tuned
   ``rho``; we fit both), with one length scale (``"se"``, as in the paper) or one per input dimension
-  (``"se_ard"``);
+  (``"se_ard"``); and the Matern kernel of smoothness 5/2 on the same scaled distance,
+  ``k(a, b) = sf2 * (1 + s + s^2 / 3) * exp(-s)`` with ``s = sqrt(5) |a - b| / length`` (``"matern52"``,
+  ``"matern52_ard"``; not in the paper: Rasmussen & Williams 2006, eq. 4.17, the kernel of Snoek et al.
+  2012 and of Optuna's GPSampler), whose samples are twice differentiable where the se kernel's are
+  infinitely so;
 - the log marginal likelihood of eq. 15, written properly: ``y ~ N(beta * m, K + noise * I)``, where the
   paper's ``K^-1`` in the quadratic form is read as ``(K + noise I)^-1`` to match its determinant term;
 - the closed-form beta of eq. 16 (the weight of the model-based mean of eq. 14), clipped to [0, 1];
@@ -44,7 +48,8 @@ __all__ = [
     "Hyperparameters",
     "GPFit",
     "GPPosterior",
-    "se_kernel",
+    "kernel_matrix",
+    "kernel_family",
     "log_marginal_likelihood",
     "profiled_beta",
     "profiled_mean",
@@ -54,7 +59,31 @@ __all__ = [
     "fixed_gp_fit",
 ]
 
-KERNELS: tuple[str, ...] = ("se", "se_ard")
+KERNELS: tuple[str, ...] = ("se", "se_ard", "matern52", "matern52_ard")
+#: The kernels' profiles k / sf2 as functions of the scaled squared distance r2 = sum_k (a_k - b_k)^2 / l_k^2.
+FAMILIES: tuple[str, ...] = ("se", "matern52")
+_SQRT5 = float(np.sqrt(5.0))
+
+
+def kernel_family(kernel: str) -> str:
+    """``"se"`` or ``"matern52"``: the profile of a kernel name of :data:`KERNELS` (``_ard`` dropped)."""
+    if kernel not in KERNELS:
+        raise ValueError(f"unknown kernel {kernel!r}; expected one of {KERNELS}")
+    return kernel.removesuffix("_ard")
+
+
+def _is_ard(kernel: str) -> bool:
+    return kernel.endswith("_ard")
+
+
+def profile(r2: np.ndarray, family: str) -> np.ndarray:
+    """k / sf2 at scaled squared distances ``r2``: eq. 17's ``exp(-r2 / 2)`` (se) or the Matern 5/2 profile
+    ``(1 + s + s^2 / 3) exp(-s)``, ``s = sqrt(5 r2)`` (Rasmussen & Williams, eq. 4.17)."""
+    if family == "se":
+        return np.exp(-0.5 * r2)
+    s = _SQRT5 * np.sqrt(r2)
+    return (1.0 + s + s * s / 3.0) * np.exp(-s)
+
 
 # --- Hyperparameter bounds (the box searched by fit_gp, in log space) ---------------------------------------
 #: Length scale. Inputs live in [-1, 1]^d, so the box is 2 wide per dimension. 0.01 (1/200 of the width) is
@@ -104,11 +133,14 @@ class Hyperparameters:
         Stored as a read-only float array.
     noise_variance : float
         Observation-noise variance added to the diagonal of K.
+    family : {"se", "matern52"}
+        The kernel's profile (:func:`profile`): eq. 17's squared exponential (the default) or Matern 5/2.
     """
 
     signal_variance: float
     length_scales: np.ndarray
     noise_variance: float
+    family: str = "se"
 
     def __post_init__(self) -> None:
         ls = np.array(self.length_scales, dtype=float).reshape(-1)
@@ -123,6 +155,8 @@ class Hyperparameters:
             object.__setattr__(self, name, value)
         if self.signal_variance <= 0:
             raise ValueError("signal_variance must be positive")
+        if self.family not in FAMILIES:
+            raise ValueError(f"unknown kernel family {self.family!r}; expected one of {FAMILIES}")
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Hyperparameters):
@@ -131,15 +165,19 @@ class Hyperparameters:
             self.signal_variance == other.signal_variance
             and self.noise_variance == other.noise_variance
             and np.array_equal(self.length_scales, other.length_scales)
+            and self.family == other.family
         )
 
     def __hash__(self) -> int:
-        return hash((self.signal_variance, tuple(self.length_scales.tolist()), self.noise_variance))
+        return hash(
+            (self.signal_variance, tuple(self.length_scales.tolist()), self.noise_variance, self.family)
+        )
 
     @property
     def kernel(self) -> str:
-        """``"se"`` when there is one length scale, else ``"se_ard"``."""
-        return "se" if self.length_scales.size == 1 else "se_ard"
+        """The kernel's name in :data:`KERNELS`: the family, with ``_ard`` where there are several length
+        scales."""
+        return self.family if self.length_scales.size == 1 else f"{self.family}_ard"
 
     @property
     def rho(self) -> np.ndarray:
@@ -147,12 +185,11 @@ class Hyperparameters:
         return 1.0 / self.length_scales**2
 
 
-def se_kernel(XA: np.ndarray, XB: np.ndarray, hp: Hyperparameters) -> np.ndarray:
-    """Squared-exponential kernel matrix (eq. 17, times a signal variance).
-
-    ``k(a, b) = signal_variance * exp(-0.5 * sum(((a - b) / length_scales)**2))``, i.e. eq. 17 with
-    ``rho = 1 / length**2``. A length-scale vector of shape ``(1,)`` gives the isotropic kernel ``"se"``, one
-    of shape ``(d,)`` the ARD kernel ``"se_ard"``.
+def kernel_matrix(XA: np.ndarray, XB: np.ndarray, hp: Hyperparameters) -> np.ndarray:
+    """The kernel matrix: ``signal_variance * profile(sum(((a - b) / length_scales)**2))``, eq. 17 with
+    ``rho = 1 / length**2`` for the se family, Matern 5/2 for ``hp.family`` "matern52" (:func:`profile`).
+    A length-scale vector of shape ``(1,)`` gives the isotropic kernel (``"se"``, ``"matern52"``), one of
+    shape ``(d,)`` the ARD kernel (``"se_ard"``, ``"matern52_ard"``).
 
     Parameters
     ----------
@@ -171,7 +208,7 @@ def se_kernel(XA: np.ndarray, XB: np.ndarray, hp: Hyperparameters) -> np.ndarray
     _check_length_scales(hp, XA.shape[1])
     # cdist computes differences directly (no |a|^2 + |b|^2 - 2ab cancellation), so k(x, x) = sf2 exactly.
     sq = cdist(XA / hp.length_scales, XB / hp.length_scales, "sqeuclidean")
-    return hp.signal_variance * np.exp(-0.5 * sq)
+    return hp.signal_variance * profile(sq, hp.family)
 
 
 # --- Linear algebra helpers ---------------------------------------------------------------------------------
@@ -198,7 +235,7 @@ def _as_vector(v: np.ndarray | None, n: int, name: str) -> np.ndarray:
 def _check_length_scales(hp: Hyperparameters, d: int) -> None:
     if hp.length_scales.size not in (1, d):
         raise ValueError(
-            f"length_scales has {hp.length_scales.size} entries, expected 1 (se) or {d} (se_ard)"
+            f"length_scales has {hp.length_scales.size} entries, expected 1 (isotropic) or {d} (ARD)"
         )
 
 
@@ -221,7 +258,7 @@ def _cholesky_with_jitter(Ky: np.ndarray) -> np.ndarray:
 
 def _factor(X: np.ndarray, hp: Hyperparameters) -> tuple[np.ndarray, bool]:
     """``cho_solve``-ready factor ``(L, True)`` of ``Ky = K + noise I``."""
-    Ky = se_kernel(X, X, hp)
+    Ky = kernel_matrix(X, X, hp)
     Ky[np.diag_indices_from(Ky)] += hp.noise_variance
     return _cholesky_with_jitter(Ky), True
 
@@ -392,19 +429,18 @@ class GPFit:
 
 
 def _pairwise_sq_diffs(X: np.ndarray, kernel: str) -> np.ndarray:
-    """Squared differences for the gradient: shape (n, n, 1) summed over dimensions for ``"se"``, (n, n, d)
-    per dimension for ``"se_ard"``."""
+    """Squared differences for the gradient: shape (n, n, 1) summed over dimensions for an isotropic kernel,
+    (n, n, d) per dimension for an ARD one."""
     X = _as_matrix(X, "X")
-    if kernel == "se":
+    kernel_family(kernel)  # a known name
+    if not _is_ard(kernel):
         return cdist(X, X, "sqeuclidean")[:, :, None]
-    if kernel == "se_ard":
-        return (X[:, None, :] - X[None, :, :]) ** 2
-    raise ValueError(f"unknown kernel {kernel!r}; expected one of {KERNELS}")
+    return (X[:, None, :] - X[None, :, :]) ** 2
 
 
-def _theta_to_hp(theta: np.ndarray) -> Hyperparameters:
+def _theta_to_hp(theta: np.ndarray, family: str = "se") -> Hyperparameters:
     """theta = [log signal_variance, log length_scales..., log noise_variance]."""
-    return Hyperparameters(float(np.exp(theta[0])), np.exp(theta[1:-1]), float(np.exp(theta[-1])))
+    return Hyperparameters(float(np.exp(theta[0])), np.exp(theta[1:-1]), float(np.exp(theta[-1])), family)
 
 
 def _hp_to_theta(hp: Hyperparameters) -> np.ndarray:
@@ -416,16 +452,17 @@ def _hp_to_theta(hp: Hyperparameters) -> np.ndarray:
 class _PairTerms:
     """What every likelihood evaluation of one fit shares, computed once per :func:`fit_gp` call.
 
-    ``D2`` holds the squared input differences, ``|x_i - x_j|^2`` of shape (n, n) for ``"se"`` and the
-    per-dimension ``(x_ik - x_jk)^2`` flattened to shape (n * n, d) for ``"se_ard"``, so that the exponent of
-    eq. 17 is one scaling (``"se"``) or one matrix-vector product (``"se_ard"``), never an (n, n, d) einsum.
+    ``D2`` holds the squared input differences, ``|x_i - x_j|^2`` of shape (n, n) for an isotropic kernel and
+    the per-dimension ``(x_ik - x_jk)^2`` flattened to shape (n * n, d) for an ARD one, so that the scaled
+    distance r2 is one scaling or one matrix-vector product, never an (n, n, d) einsum.
     ``weights`` is 1 on the diagonal, 2 above it and 0 below: for symmetric ``S`` and ``B``, ``sum(S * B) =
     sum(U * weights * B)`` whenever ``U`` agrees with ``S`` on and above the diagonal, which is all LAPACK's
     ``dpotri`` returns of ``Ky^-1``; ``weighted_D2`` is ``weights * D2``. ``Kf`` and ``Ky`` are buffers
-    reused by every evaluation.
+    reused by every evaluation; ``G`` (Matern only) the length scales' gradient weight (``signal_kernel``).
     """
 
     def __init__(self, X: np.ndarray, kernel: str) -> None:
+        self.family = kernel_family(kernel)
         D2 = _pairwise_sq_diffs(X, kernel)
         n, p = D2.shape[0], D2.shape[2]
         self.n, self.n_length = n, p
@@ -438,16 +475,27 @@ class _PairTerms:
             self.weighted_D2 = (self.weights[:, :, None] * D2).reshape(n * n, p)
         self.Kf = np.empty((n, n))
         self.Ky = np.empty((n, n))
+        self.G = self.Kf if self.family == "se" else np.empty((n, n))
 
     def signal_kernel(self, sf2: float, inv_l2: np.ndarray) -> np.ndarray:
-        """``Kf = sf2 * exp(-0.5 * sum_k rho_k D2_k)`` (eq. 17 times sf2, ``rho_k = 1 / l_k^2``), in ``self.Kf``."""
+        """``Kf = sf2 * profile(r2)``, ``r2 = sum_k rho_k D2_k`` (``rho_k = 1 / l_k^2``; eq. 17 times sf2 for
+        se), in ``self.Kf``; and ``G = -2 sf2 profile'(r2)`` in ``self.G``, so that dKf / dlog l_k =
+        G * rho_k * D2_k: G is Kf itself for se, ``(5/3) sf2 (1 + s) exp(-s)`` for Matern 5/2."""
         Kf = self.Kf
         if self.n_length == 1:
-            np.multiply(self.D2, -0.5 * inv_l2[0], out=Kf)
+            np.multiply(self.D2, inv_l2[0], out=Kf)
         else:
-            np.matmul(self.D2, -0.5 * inv_l2, out=Kf.reshape(-1))
-        np.exp(Kf, out=Kf)
-        Kf *= sf2
+            np.matmul(self.D2, inv_l2, out=Kf.reshape(-1))
+        if self.family == "se":
+            Kf *= -0.5
+            np.exp(Kf, out=Kf)
+            Kf *= sf2
+            return Kf
+        s = np.sqrt(Kf, out=Kf)
+        s *= _SQRT5
+        decay = np.exp(-s)
+        np.multiply(decay, (5.0 / 3.0) * sf2 * (1.0 + s), out=self.G)
+        np.multiply(decay, sf2 * (1.0 + s + s * s / 3.0), out=Kf)
         return Kf
 
     def symmetric_sums(self, U: np.ndarray) -> tuple[float, np.ndarray]:
@@ -516,11 +564,16 @@ def _objective(
     U = Kinv.T  # C-ordered; on and above the diagonal equal to Ky^-1 (below: finite leftovers of Ky)
     trace_W = alpha @ alpha - np.trace(U)
     np.subtract(np.outer(alpha, alpha), U, out=U)  # W on and above the diagonal
-    U *= Kf  # W * Kf on and above the diagonal
-    sum_WK, sum_WK_D2 = terms.symmetric_sums(U)
+    if terms.family == "se":
+        U *= Kf  # W * Kf on and above the diagonal (G is Kf)
+        sum_WK, sum_WG_D2 = terms.symmetric_sums(U)
+    else:
+        sum_WK = float(np.vdot(U * Kf, terms.weights))
+        U *= terms.G
+        _, sum_WG_D2 = terms.symmetric_sums(U)
     grad = np.empty_like(theta)
     grad[0] = 0.5 * sum_WK  # dKy/dlog sf2 = Kf
-    grad[1:-1] = 0.5 * sum_WK_D2 * inv_l2  # dKy/dlog l_k = Kf * D2_k / l_k^2
+    grad[1:-1] = 0.5 * sum_WG_D2 * inv_l2  # dKy/dlog l_k = G * D2_k / l_k^2 (G = Kf for se)
     grad[-1] = 0.5 * sn2 * trace_W  # dKy/dlog sn2 = sn2 I
     return -float(lml), -grad, beta, clipped, c
 
@@ -626,8 +679,9 @@ def fit_gp(
     prior_mean : numpy.ndarray of shape (n,) or None
         Model-based mean at ``X`` (eq. 11), on the same scale as ``y`` (MBOA). None means BOA: zero mean,
         beta = 0.
-    kernel : {"se", "se_ard"}
-        One length scale (eq. 17) or one per dimension.
+    kernel : {"se", "se_ard", "matern52", "matern52_ard"}
+        eq. 17's squared exponential or Matern 5/2 (:func:`profile`), with one length scale or one per
+        dimension.
     restarts : int
         Number of starting points (>= 1). The first is ``initial`` if given (a warm start from a previous
         fit, clipped into the bounds), else :func:`_default_theta`; the others are drawn log-uniformly
@@ -658,7 +712,8 @@ def fit_gp(
         raise ValueError("fit_gp needs at least one observation")
     y = _as_vector(y, n, "y")
     m = None if prior_mean is None else _as_vector(prior_mean, n, "prior_mean")
-    n_length = 1 if kernel == "se" else d
+    family = kernel_family(kernel)
+    n_length = d if _is_ard(kernel) else 1
     bounds = _log_bounds(n_length)
     gen = np.random.default_rng(rng)
 
@@ -673,7 +728,7 @@ def fit_gp(
     )
     value, _, beta, clipped, c = _objective(best_theta, terms, y, m, constant_mean)
     return GPFit(
-        hyperparameters=_theta_to_hp(best_theta),
+        hyperparameters=_theta_to_hp(best_theta, family),
         beta=float(beta),
         beta_clipped=bool(clipped),
         log_marginal_likelihood=-value,
@@ -799,7 +854,7 @@ class GPPosterior:
 
     @cached_property
     def kernel_inputs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """What ``acquisition_kernel`` reads: the inputs divided by the length scales (as :func:`se_kernel`
+        """What ``acquisition_kernel`` reads: the inputs divided by the length scales (as :func:`kernel_matrix`
         divides them), the inverse length scale of each dimension and the lower factor of K + noise I, all
         C-ordered."""
         d = self.X.shape[1]
@@ -834,7 +889,7 @@ class GPPosterior:
         if prior_mean_new is None and self.beta != 0.0:
             raise ValueError("prior_mean_new is required: the posterior has a prior mean with beta != 0")
         m_new = _as_vector(prior_mean_new, q, "prior_mean_new")
-        Ks = se_kernel(X_new, self.X, self.hp)  # k(x, X), shape (q, n)
+        Ks = kernel_matrix(X_new, self.X, self.hp)  # k(x, X), shape (q, n)
         mean = self.constant + self.beta * m_new + Ks @ self.alpha  # eq. 12
         V = solve_triangular(self.chol[0], Ks.T, lower=True, check_finite=False)
         var = self.hp.signal_variance - np.sum(V * V, axis=0)  # eq. 13, k(x, x) = signal_variance

@@ -72,7 +72,14 @@ from mboa.service.optimizer.behaviour_kernel import (
 )
 from mboa.service.optimizer.blas import one_blas_thread
 from mboa.service.optimizer.direct import direct_minimize
-from mboa.service.optimizer.gp import GPFit, GPPosterior, Hyperparameters, fit_gp, fixed_gp_fit
+from mboa.service.optimizer.gp import (
+    GPFit,
+    GPPosterior,
+    Hyperparameters,
+    fit_gp,
+    fixed_gp_fit,
+    kernel_family,
+)
 from mboa.service.optimizer.models import EpisodeData
 from mboa.service.optimizer.observations import Observations
 from mboa.service.optimizer.polish import polish_minimize
@@ -948,7 +955,7 @@ class Optimizer:
             lengths = None
             if gp.parameter_kernel is not None:
                 lengths = np.atleast_1d(np.asarray(gp.length_scale, dtype=float))
-                if gp.parameter_kernel == "se_ard" and len(lengths) == 1:
+                if gp.parameter_kernel.endswith("_ard") and len(lengths) == 1:
                     lengths = np.repeat(lengths, self.d)
             sf2, sn2 = gp.signal_variance / scale**2, gp.noise_variance / scale**2
             if gp.uses_behaviour:
@@ -959,7 +966,7 @@ class Optimizer:
                         divergences, X, residual, prior_mean, behaviour_hp, gp.kernel, constant
                     )
             else:
-                hp = Hyperparameters(sf2, lengths, sn2)
+                hp = Hyperparameters(sf2, lengths, sn2, kernel_family(gp.parameter_kernel))
 
                 def fit(prior_mean: np.ndarray | None, residual: np.ndarray, prior: str = "none") -> GPFit:
                     return fixed_gp_fit(X, residual, prior_mean, hp, constant)
