@@ -76,15 +76,20 @@ from mboa.bench.functions import (  # noqa: E402, F401
     to_domain,
 )
 from mboa.bench.results import print_above  # noqa: E402
+from mboa.client.schema import ALGORITHM_DEFAULTS  # noqa: E402
 
 SIZES = (25, 50, 100, 200, 400)
-# boa-se_ard: this project's BOA with the ARD kernel, a supplementary row of the regret tables only;
+# boa-se: this project's BOA with the paper's se kernel, a supplementary row of the regret tables only;
 # boa-constant (and mboa-constant on the tasks): gp.mean "constant", a constant prior mean fitted by eq. 15.
-METHODS = ("boa", "boa-constant", "boa-se_ard", "optuna", "skopt")
+METHODS = ("boa", "boa-se", "optuna", "skopt")
 LATENCY_METHODS = ("boa", "optuna", "optuna-warm", "skopt")
 TASK_METHODS = ("mboa", "mboa-constant", "boa", "boa-constant", "optuna", "skopt")
 CONSTANT = "-constant"  # the suffix of a method run with gp.mean "constant"
-REGRET_AT = (20, 40, 60)  # the regret tables' trials; the summary and the verdict are at the last
+REGRET_AT = (20, 40, 60)
+#: The size of BOA's default initial design, stated in the reports.
+BOA_RANDOM_THETAS = ALGORITHM_DEFAULTS["boa"]["initial_design"][
+    "n_random"
+]  # the regret tables' trials; the summary and the verdict are at the last
 
 
 NOTES = """## Setup
@@ -100,9 +105,11 @@ NOTES = """## Setup
   Hartmann-3 on [0, 1]^3, Shekel-10 on [0, 10]^4 and Dixon-Price-10 on [-10, 10]^10. Transform:
   Hartmann-6 plus 3.32237, minus 10, times 100 and times 0.01, regrets divided by the scale, so a method
   whose search does not depend on the value's units gives plain Hartmann-6's rows there.
-- This project's BOA: every StudySpec default (the isotropic `se` kernel fitted by marginal likelihood with
-  5 restarts, log EI maximized by DIRECT with budget 400 and the optimizer's default acquisition polish,
-  one random initial theta).
+- This project's BOA: every StudySpec default for `algorithm: boa` (the `matern52_ard` kernel fitted under
+  the gamma prior with 5 restarts below 50 trials, on the returns less their worst value over their spread,
+  `gp.mean: worst`; log EI maximized by DIRECT with budget 400 and the default acquisition polish; the
+  initial design of `ALGORITHM_DEFAULTS`, whose size the report's text states). Variants name what they
+  change (`boa-se`, `-zero`, `-noprior`, ...: `VARIANTS`).
 - Optuna: `GPSampler(seed=seed)` at its defaults (Matern-5/2 ARD kernel, log EI, 10 random startup trials,
   `deterministic_objective=False`), in-memory storage, `direction="minimize"`; greenlet installed, so its
   L-BFGS-B restarts run batched.
@@ -116,12 +123,12 @@ NOTES = """## Setup
   the package registry with its CUDA libraries: the venv is about 5.8 GB)."""
 
 
-def boa_spec(dim: int, seed: int, kernel: str = "se", name: str = "peers", **gp):
-    """This project's BOA study of a d-dimensional black box: every setting at the StudySpec default (the
-    ``se`` kernel fitted with the default prior and restarts on the standardized returns, log EI maximized
-    by DIRECT with budget 400 and polished, one random initial theta) but ``gp.kernel`` and the other ``gp``
-    fields given; the policy section only sets d (a linear policy on a d-dimensional observation, never
-    run)."""
+def boa_spec(dim: int, seed: int, kernel: str | None = None, name: str = "peers", **gp):
+    """This project's BOA study of a d-dimensional black box: every setting at the StudySpec default for
+    BOA (client.schema.ALGORITHM_DEFAULTS: the matern52_ard kernel fitted under the gamma prior on the
+    returns less their worst value over their spread, and its random initial design; log EI maximized by
+    DIRECT with budget 400 and polished) but ``gp.kernel`` (when given) and the other ``gp`` fields given;
+    the policy section only sets d (a linear policy on a d-dimensional observation, never run)."""
     from mboa.client.schema import StudySpec
 
     return StudySpec.model_validate(
@@ -129,7 +136,7 @@ def boa_spec(dim: int, seed: int, kernel: str = "se", name: str = "peers", **gp)
             "name": name,
             "algorithm": "boa",
             "seed": seed,
-            "gp": {"kernel": kernel, **gp},
+            "gp": gp if kernel is None else {"kernel": kernel, **gp},
             "policy": {
                 "family": "linear_gaussian",
                 "observation_size": dim,
@@ -145,7 +152,7 @@ def boa_spec(dim: int, seed: int, kernel: str = "se", name: str = "peers", **gp)
 class BoaMethod:
     """This project's ``Optimizer`` on [-1, 1]^d, maximizing -f of the mapped theta."""
 
-    def __init__(self, lower, upper, seed: int, kernel: str = "se", spec=None):
+    def __init__(self, lower, upper, seed: int, kernel: str | None = None, spec=None):
         from mboa.service.optimizer import Optimizer
 
         self.lower, self.upper = np.asarray(lower, float), np.asarray(upper, float)
@@ -165,11 +172,27 @@ class BoaMethod:
             self.optimizer.observe(np.clip(from_domain(xi, self.lower, self.upper), -1, 1), -float(yi))
 
 
-class OptunaMethod:
-    """Optuna's ``GPSampler(seed=seed)`` at its defaults (10 random startup trials), minimizing."""
+class _SquaredExponential:
+    """Stands in for Optuna's ``Matern52Kernel`` (an autograd function of the scaled squared distance) in the
+    diagnostic method ``optuna-se``: ``exp(-r2 / 2)``, eq. 17's profile, differentiated by PyTorch."""
 
-    def __init__(self, lower, upper, seed: int):
+    @staticmethod
+    def apply(squared_distance):
+        import torch
+
+        return torch.exp(-0.5 * squared_distance)
+
+
+class OptunaMethod:
+    """Optuna's ``GPSampler(seed=seed)`` at its defaults (10 random startup trials), minimizing. With
+    ``se_kernel`` (the method ``optuna-se``, a diagnostic, not a peer): the same sampler with its Matern 5/2
+    kernel replaced by the squared exponential during each of its suggestions, which tells how much of a
+    difference between BOA and Optuna the kernel makes."""
+
+    def __init__(self, lower, upper, seed: int, se_kernel: bool = False):
         import optuna
+
+        self.se_kernel = se_kernel
 
         self.optuna = optuna
         optuna.logging.set_verbosity(optuna.logging.WARNING)
@@ -185,8 +208,18 @@ class OptunaMethod:
         self._trial = None
 
     def suggest(self) -> np.ndarray:
-        self._trial = self.study.ask()  # the first suggest_float runs sample_relative: GP fit and EI search
-        return np.array([self._trial.suggest_float(k, d.low, d.high) for k, d in self.distributions.items()])
+        from optuna._gp import gp as optuna_gp
+
+        matern = optuna_gp.Matern52Kernel
+        if self.se_kernel:
+            optuna_gp.Matern52Kernel = _SquaredExponential
+        try:
+            self._trial = self.study.ask()  # the first suggest_float runs sample_relative: GP fit, EI search
+            return np.array(
+                [self._trial.suggest_float(k, d.low, d.high) for k, d in self.distributions.items()]
+            )
+        finally:
+            optuna_gp.Matern52Kernel = matern
 
     def told(self, x, y: float) -> None:
         self.study.tell(self._trial, float(y))
@@ -232,6 +265,7 @@ class SkoptMethod:
 #: The variant suffixes of ``boa`` and ``mboa`` (``boa-se_ard-zero``, ``mboa-constant``): each sets one field of
 #: the gp section.
 VARIANTS = {
+    "se": ("kernel", "se"),
     "se_ard": ("kernel", "se_ard"),
     "matern52": ("kernel", "matern52"),
     "matern52_ard": ("kernel", "matern52_ard"),
@@ -262,11 +296,13 @@ def gp_variant(name: str) -> tuple[str, dict]:
     return algorithm, overrides
 
 
-def make_method(name: str, lower, upper, seed: int, kernel: str = "se"):
+def make_method(name: str, lower, upper, seed: int, kernel: str | None = None):
     if name.startswith("boa"):
         _, gp = gp_variant(name)
         spec = boa_spec(len(lower), seed, gp.pop("kernel", kernel), **gp)
         return BoaMethod(lower, upper, seed, spec=spec)
+    if name == "optuna-se":
+        return OptunaMethod(lower, upper, seed, se_kernel=True)
     if name.startswith("optuna"):
         return OptunaMethod(lower, upper, seed)
     if name == "skopt":
@@ -814,7 +850,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--task-seeds", type=int, default=5, help="tasks: seeds 0..N-1")
     parser.add_argument("--episodes", default="cartpole=30,mountain_car=30", help="tasks: episodes per task")
-    parser.add_argument("--boa-kernel", choices=("se", "se_ard"), default="se", help="BOA's GP kernel")
+    parser.add_argument(
+        "--boa-kernel",
+        choices=("se", "se_ard", "matern52", "matern52_ard"),
+        default=None,
+        help="BOA's GP kernel (default: the StudySpec default for boa)",
+    )
     parser.add_argument(
         "--jobs", type=int, default=1, help="processes for the regret and task runs (latency: always one)"
     )
@@ -906,11 +947,12 @@ def main(argv: list[str] | None = None) -> int:
             "unit is 1 but for the scaled Hartmann-6 of the transform half (100 and 0.01), so every regret "
             "of that half is in plain Hartmann-6's units. Threshold: the regret of the best of about 1000 "
             "uniformly random points (the 0.1th percentile of the regret of 200 000, `bench/functions.py`); "
-            "'above' counts the seeds whose regret is above it. `boa-constant` and `boa-se_ard` are not defaults: "
-            "this project's BOA with `gp.mean = constant` (a constant prior mean fitted by the marginal "
-            "likelihood; both peers standardize the values, which makes their mean the GP's) and with "
-            "`gp.kernel = se_ard` (one length scale per dimension, as both peers have), for comparison. Seeds "
-            f"{seeds[0]}-{seeds[-1]}; initial designs: BOA 1 random theta (StudySpec default), Optuna "
+            "'above' counts the seeds whose regret is above it. A `boa-` method with suffixes is BOA with the "
+            "gp fields they name (`VARIANTS`: `-se`, `-se_ard`, `-matern52` for gp.kernel, `-zero`, "
+            "`-standardized`, `-constant` for gp.mean, `-noprior`, `-lognormal` for gp.prior) and the rest "
+            "at BOA's defaults. Seeds "
+            f"{seeds[0]}-{seeds[-1]}; initial designs: BOA {BOA_RANDOM_THETAS} random thetas (StudySpec "
+            "default for boa), Optuna "
             "GPSampler 10 random trials (n_startup_trials default), scikit-optimize 10 random points "
             f"(n_initial_points default); {args.jobs} process(es), part wall time "
             f"{time.monotonic() - t0:.0f} s.{note}\n\n"
@@ -951,7 +993,7 @@ def main(argv: list[str] | None = None) -> int:
         f"One thread each: OPENBLAS/OMP/MKL_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}/"
         f"{os.environ.get('OMP_NUM_THREADS')}/{os.environ.get('MKL_NUM_THREADS')}, threadpoolctl limit 1 "
         f"(loaded: {blas}), torch.set_num_threads(1).\nVersions: {versions()}.\nCode: {git_state()}. "
-        f"BOA's GP kernel: {args.boa_kernel}."
+        f"BOA's GP kernel: {args.boa_kernel or 'the default'}."
     )
     print(context)
     if args.write:

@@ -7,7 +7,7 @@ over the wire must be finite; validation errors name the field and the reason.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -434,7 +434,8 @@ class GPSpec(_Strict):
         "se", "se_ard", "matern52", "matern52_ard", "behaviour", "se*behaviour", "se_ard*behaviour"
     ] = Field(
         default="se",
-        description="se (default): the squared-exponential kernel of eq. 17 with one length scale l, k(a, b) "
+        description="default: se for mboa, matern52_ard for boa (ALGORITHM_DEFAULTS). se: the squared-exponential "
+        "kernel of eq. 17 with one length scale l, k(a, b) "
         "= signal_variance * exp(-|a - b|^2 / (2 l^2)); se_ard: one length scale per parameter; matern52: the "
         "Matern kernel of smoothness 5/2, k(a, b) = signal_variance * (1 + s + s^2 / 3) exp(-s) with s = "
         "sqrt(5) |a - b| / l (not in the paper; Optuna's GPSampler's kernel); matern52_ard: one l per parameter; "
@@ -462,9 +463,10 @@ class GPSpec(_Strict):
         "c + beta * m",
     )
     prior: Literal["gamma", "lognormal", "none"] = Field(
-        default="gamma",
+        default="none",
         description="the prior on the hyperparameters whose log density is added to eq. 15 (a maximum a "
-        "posteriori fit, on the standardized scale): gamma (default): Optuna GPSampler's priors (a gamma-like "
+        "posteriori fit, on the standardized scale); default: none for mboa, gamma for boa (ALGORITHM_DEFAULTS). "
+        "gamma: Optuna GPSampler's priors (a gamma-like "
         "density on each inverse squared length scale, Gamma(2, 1) on the signal variance, Gamma(1.1, 30) on "
         "the noise variance); lognormal: the dimension-scaled log-normal length-scale prior of Hvarfner et al. "
         "(ICML 2024, BoTorch's default) with BoTorch's LogNormal(-4, 1) on the noise variance and Gamma(2, 1) "
@@ -588,8 +590,18 @@ class InitialDesign(_Strict):
         le=1000,
         description="the number of thetas drawn uniformly from [-1, 1]^d (from the study's seed): an ask is "
         "random while fewer than n_random trials are complete or running (and while none is complete). "
-        "Default 1",
+        "Default 1 for mboa (the model is of use from the first trajectory), 10 for boa (ALGORITHM_DEFAULTS)",
     )
+
+
+#: The fields whose default depends on the algorithm, by section, each chosen on its own benchmarks
+#: (docs/design.md, step 3): BOA's on the development half of the regret suite (bench/peers.py), MBOA's on
+#: the paper's tasks (bench/paired_tasks.py). A spec that leaves a field out gets its algorithm's value
+#: here; the sections' own field defaults are MBOA's, the default algorithm's.
+ALGORITHM_DEFAULTS: dict[str, dict[str, dict[str, Any]]] = {
+    "boa": {"gp": {"kernel": "matern52_ard", "prior": "gamma"}, "initial_design": {"n_random": 10}},
+    "mboa": {"gp": {"kernel": "se", "prior": "none"}, "initial_design": {"n_random": 1}},
+}
 
 
 class StudySpec(_Strict):
@@ -622,13 +634,19 @@ class StudySpec(_Strict):
         description="the learned models (eq. 18) and the model rollouts (eq. 11) of MBOA: required for "
         "mboa; boa does not search with it. With one, model.horizon bounds the episodes",
     )
-    gp: GPSpec = Field(default=GPSpec(), description="the Gaussian process over the returns (eq. 12-17)")
+    gp: GPSpec = Field(
+        default=GPSpec(),
+        description="the Gaussian process over the returns (eq. 12-17); the fields it leaves out take their "
+        "algorithm's defaults (ALGORITHM_DEFAULTS: for boa the matern52_ard kernel and the gamma prior)",
+    )
     acquisition: AcquisitionSpec = Field(
         default=AcquisitionSpec(),
         description="expected improvement (eq. 5-6) and how it is maximized over [-1, 1]^d",
     )
     initial_design: InitialDesign = Field(
-        default=InitialDesign(), description="the uniformly random thetas that start the study"
+        default=InitialDesign(),
+        description="the uniformly random thetas that start the study (n_random: by default its algorithm's, "
+        "ALGORITHM_DEFAULTS)",
     )
     max_trials: int | None = Field(
         default=None,
@@ -649,6 +667,25 @@ class StudySpec(_Strict):
         max_length=4096,
         description="free text for people, up to 4096 characters; never interpreted",
     )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _algorithm_defaults(cls, data: Any) -> Any:
+        """Fill the fields a spec leaves out of its gp and initial_design sections with its algorithm's
+        defaults (:data:`ALGORITHM_DEFAULTS`); the stored spec says the values filled in."""
+        if not isinstance(data, dict) or data.get("algorithm", "mboa") not in ALGORITHM_DEFAULTS:
+            return data  # not a mapping, or an unknown algorithm: the field validation says what is wrong
+        filled = dict(data)
+        for section, defaults in ALGORITHM_DEFAULTS[data.get("algorithm", "mboa")].items():
+            value = data.get(section, {})
+            if isinstance(value, BaseModel):
+                given = {name: getattr(value, name) for name in value.model_fields_set}
+            elif isinstance(value, dict):
+                given = value
+            else:
+                continue  # not a section: its field validation says what is wrong
+            filled[section] = {**defaults, **given}
+        return filled
 
     @model_validator(mode="after")
     def _check(self) -> StudySpec:

@@ -18,6 +18,7 @@ from sklearn.gaussian_process.kernels import RBF, ConstantKernel
 
 from mboa.client.http import Client
 from mboa.client.policies import Policy
+from mboa.client.schema import StudySpec
 from mboa.client.worker import run_episode
 from mboa.service.optimizer import Optimizer
 from mboa.service.optimizer.gp import (
@@ -25,13 +26,14 @@ from mboa.service.optimizer.gp import (
     _hp_to_theta,
     _objective,
     _PairTerms,
+    kernel_matrix,
     profiled_mean,
-    se_kernel,
 )
 from mboa.sims.cartpole import CartPoleEnv, preset
 
 SIGNAL_VARIANCE, LENGTH_SCALE, NOISE_VARIANCE = 400.0, 0.7, 4.0  # return units
 FIXED = {
+    "kernel": "se",
     "fit": "fixed",
     "signal_variance": SIGNAL_VARIANCE,
     "length_scale": LENGTH_SCALE,
@@ -40,7 +42,7 @@ FIXED = {
 
 
 def gram(X: np.ndarray, hp: Hyperparameters) -> np.ndarray:
-    return se_kernel(X, X, hp) + hp.noise_variance * np.eye(len(X))
+    return kernel_matrix(X, X, hp) + hp.noise_variance * np.eye(len(X))
 
 
 def scipy_mean(y: np.ndarray, m: np.ndarray | None, Ky: np.ndarray) -> tuple[float, float]:
@@ -71,7 +73,7 @@ def test_the_profiled_constant_and_beta_maximize_the_likelihood(case):
     X = rng.uniform(-1, 1, size=(25, 3))
     hp = Hyperparameters(1.3, 0.6, 0.05)
     Ky = gram(X, hp)
-    f = rng.multivariate_normal(np.zeros(len(X)), se_kernel(X, X, hp)) + rng.normal(0, 0.2, len(X))
+    f = rng.multivariate_normal(np.zeros(len(X)), kernel_matrix(X, X, hp)) + rng.normal(0, 0.2, len(X))
     m = np.sin(2 * X[:, 0]) + X[:, 1] ** 2  # a "model-based mean" that is not constant
     weight = {"boa": None, "interior_beta": 0.6, "beta_above_1": 1.8, "beta_below_0": -0.9}[case]
     y = -4.0 + f + (0.0 if weight is None else weight * m)
@@ -157,7 +159,7 @@ def written_out(X: np.ndarray, y: np.ndarray, points: np.ndarray, m=None, m_poin
         c = ones @ np.linalg.solve(Ky, y - beta * m) / (ones @ np.linalg.solve(Ky, ones))
     prior = c + (0.0 if m is None else beta * m)
     prior_points = c + (0.0 if m_points is None else beta * m_points)
-    k = se_kernel(points, X, hp)
+    k = kernel_matrix(points, X, hp)
     mean = prior_points + k @ np.linalg.solve(Ky, y - prior)
     var = SIGNAL_VARIANCE - np.sum(k * np.linalg.solve(Ky, k.T).T, axis=1)
     return mean, np.sqrt(var), c, beta
@@ -242,13 +244,29 @@ def test_mboa_with_the_constant_mean_is_eq_12_to_16_with_c_and_beta_fitted_toget
     assert suggestion.info.predicted_sd == pytest.approx(sd[0], rel=1e-7)
 
 
-def test_the_worst_mean_and_gamma_prior_are_the_default_and_change_nothing():
-    """gp.mean defaults to worst and gp.prior to gamma, and a study that says so asks exactly what one that
-    does not say it asks; the paper's zero mean is asked for by name."""
-    assert preset().gp.mean == "worst" and preset().gp.prior == "gamma"
+def test_the_algorithms_defaults_are_filled_in_and_change_nothing():
+    """gp.mean defaults to worst; gp.kernel, gp.prior and initial_design.n_random to their algorithm's
+    (ALGORITHM_DEFAULTS: MBOA the paper's se kernel by maximum likelihood from one random theta, BOA
+    matern52_ard under the gamma prior from 10), what the spec leaves out and no more; a study that says the defaults asks exactly what one that does not say them asks; the paper's
+    zero mean is asked for by name."""
+    assert (preset().gp.mean, preset().gp.kernel, preset().gp.prior) == ("worst", "se", "none")
+    boa = preset(algorithm="boa").gp
+    assert (boa.mean, boa.kernel, boa.prior) == ("worst", "matern52_ard", "gamma")
+    assert preset(algorithm="boa", gp={"kernel": "se"}).gp.prior == "gamma"
+    assert preset(algorithm="boa", gp={"prior": "none"}).gp.kernel == "matern52_ard"
+    assert (preset().initial_design.n_random, preset(algorithm="boa").initial_design.n_random) == (1, 10)
+    assert preset(algorithm="boa", initial_design={"n_random": 2}).initial_design.n_random == 2
+    assert StudySpec.model_validate(preset(algorithm="boa").model_dump(mode="json")) == preset(
+        algorithm="boa"
+    )
     assert preset(gp={"mean": "zero"}).gp.mean == "zero"
     said = Optimizer(
-        preset(name="c", algorithm="boa", gp={"mean": "worst", "prior": "gamma"}, acquisition={"budget": 60})
+        preset(
+            name="c",
+            algorithm="boa",
+            gp={"mean": "worst", "prior": "gamma", "kernel": "matern52_ard"},
+            acquisition={"budget": 60},
+        )
     )
     unsaid = Optimizer(preset(name="c", algorithm="boa", acquisition={"budget": 60}))
     for optimizer in (said, unsaid):
