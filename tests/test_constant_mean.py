@@ -247,8 +247,9 @@ def test_mboa_with_the_constant_mean_is_eq_12_to_16_with_c_and_beta_fitted_toget
 def test_the_algorithms_defaults_are_filled_in_and_change_nothing():
     """gp.mean defaults to worst; gp.kernel, gp.prior and initial_design.n_random to their algorithm's
     (ALGORITHM_DEFAULTS: MBOA the paper's se kernel by maximum likelihood from one random theta, BOA
-    matern52_ard under the gamma prior from 10), what the spec leaves out and no more; a study that says the defaults asks exactly what one that does not say them asks; the paper's
-    zero mean is asked for by name."""
+    matern52_ard under the gamma prior from 10), what the spec leaves out and no more; a study that says the
+    defaults asks exactly what one that does not say them asks; the paper's zero mean is asked for by
+    name."""
     assert (preset().gp.mean, preset().gp.kernel, preset().gp.prior) == ("worst", "se", "none")
     boa = preset(algorithm="boa").gp
     assert (boa.mean, boa.kernel, boa.prior) == ("worst", "matern52_ard", "gamma")
