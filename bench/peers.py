@@ -282,11 +282,15 @@ VARIANTS = {
 def gp_variant(name: str) -> tuple[str, dict]:
     """``boa``, ``mboa`` and their variants ``<algorithm>[-suffix]...`` (:data:`VARIANTS`: ``-se_ard`` for
     gp.kernel se_ard, ``-constant``, ``-zero`` (the paper's raw zero mean) or ``-standardized`` for gp.mean,
-    ``-gamma``, ``-lognormal`` or ``-noprior`` for gp.prior): the algorithm and the gp section's overrides;
+    ``-gamma``, ``-lognormal`` or ``-noprior`` for gp.prior; ``-init<N>`` for N random initial thetas): the
+    algorithm and the gp section's overrides, with ``initial_design`` among them where ``-init<N>`` says so;
     ValueError for any other name."""
     algorithm, *suffixes = name.split("-")
     overrides = {}
     for suffix in suffixes:
+        if suffix.startswith("init") and suffix[4:].isdigit() and int(suffix[4:]) >= 1:
+            overrides["initial_design"] = {"n_random": int(suffix[4:])}
+            continue
         if suffix not in VARIANTS:
             raise ValueError(f"unknown method {name!r}: unknown suffix {suffix!r}")
         field, value = VARIANTS[suffix]
@@ -299,7 +303,10 @@ def gp_variant(name: str) -> tuple[str, dict]:
 def make_method(name: str, lower, upper, seed: int, kernel: str | None = None):
     if name.startswith("boa"):
         _, gp = gp_variant(name)
+        initial = gp.pop("initial_design", None)
         spec = boa_spec(len(lower), seed, gp.pop("kernel", kernel), **gp)
+        if initial is not None:
+            spec = spec.model_copy(update={"initial_design": spec.initial_design.model_copy(update=initial)})
         return BoaMethod(lower, upper, seed, spec=spec)
     if name == "optuna-se":
         return OptunaMethod(lower, upper, seed, se_kernel=True)
@@ -643,7 +650,9 @@ def _task_job(job: tuple) -> list[float]:
         from mboa.bench.demo import run_in_process
 
         algorithm, gp = gp_variant(method)
-        return run_in_process(task, episodes, seed, algorithm, overrides={"gp": gp} if gp else None).returns
+        initial = gp.pop("initial_design", None)
+        overrides = ({"gp": gp} if gp else {}) | ({"initial_design": initial} if initial else {})
+        return run_in_process(task, episodes, seed, algorithm, overrides=overrides or None).returns
     return run_task_peer(task, episodes, seed, method)
 
 

@@ -28,7 +28,8 @@ NO_TRAJECTORY = "trajectory: a study with a behaviour kernel needs the trajector
 
 
 def behaviour_spec(task: str, algorithm: str, kernel: str):
-    """A small study of ``task`` with the gp ``kernel``: DIRECT budget 60, few model rollouts (MBOA)."""
+    """A small study of ``task`` with the gp ``kernel``: DIRECT budget 60, few model rollouts (MBOA), one
+    random initial theta (BOA's default is 10), so that the GP asks from the second episode on."""
     module = {"cartpole": cartpole, "mountain_car": mountain_car}[task]
     overrides = {}
     if algorithm == "mboa":
@@ -40,6 +41,7 @@ def behaviour_spec(task: str, algorithm: str, kernel: str):
         seed=0,
         gp={"kernel": kernel},
         acquisition={"budget": 60},
+        initial_design={"n_random": 1},
         **overrides,
     )
 

@@ -510,3 +510,28 @@ def test_fixed_gp_fit_profiles_beta_at_given_hyperparameters() -> None:
     assert fit.log_marginal_likelihood == pytest.approx(log_marginal_likelihood(X, y, m, HP_SE, fit.beta))
     boa = fixed_gp_fit(X, y, None, HP_SE)
     assert (boa.beta, boa.beta_clipped) == (0.0, False), "BOA fixed fit must have beta = 0"
+
+
+def test_fit_gp_on_a_subset_fits_the_subset_and_reports_every_observation() -> None:
+    """subset: the hyperparameters maximize eq. 15 on the drawn points (no worse there than the full fit's),
+    beta and the reported likelihood are eq. 16 and eq. 15 on all n, the draw is the rng's, and with no more
+    observations than the subset the fit is the full one."""
+    X, y = _data(120, 3, seed=31)
+    m = 0.5 * _model_mean(X)
+    y = y + 0.4 * m
+    full = fit_gp(X, y, m, kernel="se_ard", restarts=1, rng=7)
+    part = fit_gp(X, y, m, kernel="se_ard", restarts=1, rng=7, subset=60)
+    assert part == fit_gp(X, y, m, kernel="se_ard", restarts=1, rng=7, subset=60)
+    assert fit_gp(X, y, m, kernel="se_ard", restarts=1, rng=7, subset=120) == full
+    drawn = np.sort(np.random.default_rng(7).choice(120, size=60, replace=False))
+    terms = _PairTerms(X[drawn], "se_ard")
+    args = (terms, y[drawn], m[drawn], False, "none", 3)
+    at_part = _negative_log_posterior_and_grad(_hp_to_theta(part.hyperparameters), *args)[0]
+    at_full = _negative_log_posterior_and_grad(_hp_to_theta(full.hyperparameters), *args)[0]
+    assert at_part <= at_full + 1e-6 * abs(at_full)
+    assert part.log_marginal_likelihood == pytest.approx(
+        log_marginal_likelihood(X, y, m, part.hyperparameters, part.beta), rel=1e-12
+    )
+    hp = part.hyperparameters
+    expected_beta = profiled_beta(cho_factor(_ky(X, hp)), y, m)[0]
+    assert part.beta == pytest.approx(expected_beta, rel=1e-9)

@@ -660,6 +660,7 @@ def fit_gp(
     initial: GPFit | Hyperparameters | None = None,
     constant_mean: bool = False,
     prior: str = "none",
+    subset: int | None = None,
 ) -> GPFit:
     """Fit hyperparameters by maximum marginal likelihood (eq. 15), or maximum a posteriori under one of
     prior.py's priors, profiling beta (eq. 16) for MBOA.
@@ -697,6 +698,12 @@ def fit_gp(
     prior : {"none", "gamma", "lognormal"}
         The hyperparameter prior (prior.py) whose log density is added to eq. 15; "none" (the default here):
         maximum likelihood, the paper's.
+    subset : int or None
+        With more than ``subset`` observations, the hyperparameters are fitted to ``subset`` of them drawn
+        without replacement from ``rng`` (after the restarts' points), the subset-of-data estimate of
+        Rasmussen & Williams (2006, section 8.3.2): each evaluation then costs a Cholesky factor of that
+        size instead of n. beta, c and the returned log marginal likelihood are then eq. 16 and eq. 15 on
+        all n at the fitted hyperparameters. None: every observation.
 
     Returns
     -------
@@ -722,10 +729,19 @@ def fit_gp(
     starts = [first]
     starts += list(gen.uniform(bounds[:, 0], bounds[:, 1], size=(restarts - 1, bounds.shape[0])))
 
-    terms = _PairTerms(X, kernel)
+    fitted = np.arange(n)
+    if subset is not None and n > subset:
+        fitted = np.sort(gen.choice(n, size=subset, replace=False))
+    m_fitted = None if m is None else m[fitted]
+    terms = _PairTerms(X[fitted], kernel)
     best_theta = best_of_starts(
-        _negative_log_posterior_and_grad, (terms, y, m, constant_mean, prior, d), starts, bounds
+        _negative_log_posterior_and_grad,
+        (terms, y[fitted], m_fitted, constant_mean, prior, d),
+        starts,
+        bounds,
     )
+    if len(fitted) < n:
+        terms = _PairTerms(X, kernel)  # eq. 15-16 on every observation at the fitted hyperparameters
     value, _, beta, clipped, c = _objective(best_theta, terms, y, m, constant_mean)
     return GPFit(
         hyperparameters=_theta_to_hp(best_theta, family),

@@ -144,6 +144,15 @@ def gp_restarts(restarts: int | None, n: int) -> int:
     return 5 if n < 50 else 2 if n < 100 else 1
 
 
+#: Above this many completed trials the GP's hyperparameters are fitted to this many of them, drawn from
+#: the data version's generator (gp.fit_gp's subset: the subset-of-data estimate), and the posterior is
+#: conditioned on all. Each likelihood evaluation is a Cholesky factor of the fitted points, so the fit at 400
+#: trials costs about 1/64 of the full one; hyperparameters change slowly with n once there are a hundred
+#: points, and the subset is drawn anew for each data version. BOA's ask at 200-400 trials was three times
+#: as fast as a fresh Optuna GPSampler's at most before it (docs/results/peers_latency.md).
+GP_FIT_SUBSET = 100
+
+
 def polish_budget(spec: StudySpec) -> int:
     """The most points an ask's local polish evaluates: ``acquisition.polish_budget``, by default twice
     DIRECT's budget for BOA (POLISH_BUDGET_FACTOR) and a quarter of it for MBOA (MODEL_POLISH_BUDGET_FRACTION),
@@ -978,7 +987,7 @@ class Optimizer:
                 common = dict(kernel=gp.kernel, restarts=restarts, rng=rng, constant_mean=constant)
                 if gp.uses_behaviour:  # the behaviour kernel's fit is maximum likelihood (no prior)
                     return fit_behaviour_gp(divergences, X, residual, prior_mean, **common)
-                return fit_gp(X, residual, prior_mean, prior=prior, **common)
+                return fit_gp(X, residual, prior_mean, prior=prior, subset=GP_FIT_SUBSET, **common)
 
         if gp.mean in STANDARDIZED_MEANS:
             return self._standardized_fit(fit, y, m, m_own_start, gp.prior, gp.fit == "fixed", gp.mean)
