@@ -134,7 +134,14 @@ def costs(thetas: np.ndarray) -> np.ndarray:
 
 def observed_boa(mean: str, n: int = 9, seed: int = 0) -> tuple[Optimizer, np.ndarray, np.ndarray]:
     optimizer = Optimizer(
-        preset(name="c", algorithm="boa", seed=seed, gp={**FIXED, "mean": mean}, acquisition={"budget": 80})
+        preset(
+            name="c",
+            algorithm="boa",
+            seed=seed,
+            gp={**FIXED, "mean": mean},
+            acquisition={"budget": 80},
+            initial_design={"n_random": 1},
+        )
     )
     X = np.random.default_rng(seed).uniform(-1, 1, size=(n, optimizer.d))
     y = costs(X)
@@ -280,7 +287,14 @@ def test_a_constant_mean_study_through_the_server_asks_as_in_process(server):
     """A BOA cart-pole study with gp.mean constant, created over HTTP: its spec says so, and after four
     episodes of the real simulator its ask is the in-process optimizer's, with the same predicted mean; a
     mean it does not know is 422 naming gp.mean, and creates nothing."""
-    spec = preset(name="level", algorithm="boa", seed=1, gp={"mean": "constant"}, acquisition={"budget": 60})
+    spec = preset(
+        name="level",
+        algorithm="boa",
+        seed=1,
+        gp={"mean": "constant"},
+        acquisition={"budget": 60},
+        initial_design={"n_random": 1},
+    )
     reference = Optimizer(spec)
     env, policy = CartPoleEnv(), Policy(spec.policy)
     with Client(server.url) as client:
