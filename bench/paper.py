@@ -210,11 +210,12 @@ def plan(
 def study_spec(task: str, method: str, seed: int, episodes: int):
     """The StudySpec of one seed of a Bayesian method: the task's preset (for pendulum docs/specs/pendulum-v1.json
     with ``policy.noise_std`` = PENDULUM_NOISE_STD) named ``TASK-METHOD-SEED``, at most ``episodes`` trials,
-    and for a behaviour method ``gp: {"kernel": "behaviour"}``."""
+    one random initial theta (as Algorithms 1 and 2 of the paper start; BOA's StudySpec default is 10), and
+    for a behaviour method ``gp: {"kernel": "behaviour"}``; the rest at the algorithm's defaults."""
     from mboa.client.schema import StudySpec
     from mboa.sims import get_task
 
-    overrides: dict = {"max_trials": episodes}
+    overrides: dict = {"max_trials": episodes, "initial_design": {"n_random": 1}}
     if kernel_of(method) != "se":
         overrides["gp"] = {"kernel": kernel_of(method)}
     name, algorithm = f"{task}-{method}-{seed}", algorithm_of(method)

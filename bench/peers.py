@@ -276,6 +276,8 @@ VARIANTS = {
     "gamma": ("prior", "gamma"),
     "lognormal": ("prior", "lognormal"),
     "noprior": ("prior", "none"),
+    "r1": ("restarts", 1),
+    "r2": ("restarts", 2),
 }
 
 
@@ -917,7 +919,8 @@ def main(argv: list[str] | None = None) -> int:
 
     sections = []
     if "latency" in parts:
-        methods = [m for m in LATENCY_METHODS if chosen is None or m in chosen]
+        # boa first (the ratios are to it), then the peers and any boa variant asked for, in the order given
+        methods = list(LATENCY_METHODS) if chosen is None else ["boa", *(m for m in chosen if m != "boa")]
         problems = [SUITE[name] for name in named or LATENCY_FUNCTIONS]
         sizes = [int(s) for s in args.sizes.split(",")]
         t0 = time.monotonic()

@@ -673,10 +673,11 @@ class StudySpec(_Strict):
     def _algorithm_defaults(cls, data: Any) -> Any:
         """Fill the fields a spec leaves out of its gp and initial_design sections with its algorithm's
         defaults (:data:`ALGORITHM_DEFAULTS`); the stored spec says the values filled in."""
-        if not isinstance(data, dict) or data.get("algorithm", "mboa") not in ALGORITHM_DEFAULTS:
+        algorithm = data.get("algorithm", "mboa") if isinstance(data, dict) else None
+        if not isinstance(algorithm, str) or algorithm not in ALGORITHM_DEFAULTS:
             return data  # not a mapping, or an unknown algorithm: the field validation says what is wrong
         filled = dict(data)
-        for section, defaults in ALGORITHM_DEFAULTS[data.get("algorithm", "mboa")].items():
+        for section, defaults in ALGORITHM_DEFAULTS[algorithm].items():
             value = data.get(section, {})
             if isinstance(value, BaseModel):
                 given = {name: getattr(value, name) for name in value.model_fields_set}

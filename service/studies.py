@@ -1373,8 +1373,9 @@ class Studies:
         betas = [infos[t.id].get("beta") for t in trials]
         fitted = [infos[t.id] for t in trials if infos[t.id].get("source") == "acquisition"]
         at_bounds = ((fitted[-1].get("hyperparameters") or {}).get("at_bounds") or []) if fitted else []
+        # compute.call passes positional arguments only (they cross to a worker process)
         return self._compute.call(
-            model_diagnostics, state.spec, episodes, model_returns, betas, thetas, gp_at_bounds=at_bounds
+            model_diagnostics, state.spec, episodes, model_returns, betas, thetas, at_bounds
         )
 
     # -- background ----------------------------------------------------------------------------------------

@@ -34,6 +34,7 @@ def black_box(gp: dict, seed: int = 0) -> StudySpec:
             "seed": seed,
             "gp": gp,
             "acquisition": {"budget": 120},
+            "initial_design": {"n_random": 1},
             "policy": {
                 "family": "linear_gaussian",
                 "observation_size": 3,
@@ -102,7 +103,12 @@ def test_a_matern_study_through_the_server_asks_as_in_process(server) -> None:
     episodes of the real simulator its asks are the in-process optimizer's; a kernel it does not know is 422
     naming gp.kernel, and creates nothing."""
     spec = preset(
-        name="smooth", algorithm="boa", seed=2, gp={"kernel": "matern52"}, acquisition={"budget": 60}
+        name="smooth",
+        algorithm="boa",
+        seed=2,
+        gp={"kernel": "matern52"},
+        acquisition={"budget": 60},
+        initial_design={"n_random": 1},
     )
     reference = Optimizer(spec)
     env, policy = CartPoleEnv(), Policy(spec.policy)

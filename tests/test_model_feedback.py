@@ -39,8 +39,10 @@ def test_trials_and_diagnostics_show_the_model_and_both_transports_agree(zenoh_s
         [(trials[i].model_mean, trials[i].return_) for i in order],
         [t.beta for t in trials],
         [np.array(trials[i].theta) for i in order],
+        reported.gp_at_bounds,  # the last acquisition ask's fit, which the server alone records
     )
     assert reported == expected
+    assert all(name.endswith(("_low", "_high")) for name in reported.gp_at_bounds)
     assert reported.n_episodes == 5 and len(reported.state_rmse) == 4
     assert reported.held_out_return_correlation is not None and reported.n_held_out_returns == 5
     assert reported.model_return_correlation is not None and reported.beta_recent == [

@@ -13,7 +13,8 @@ from mboa.sims.cartpole import CartPoleEnv, preset
 
 
 def small(**overrides):
-    return preset(name="t", acquisition={"budget": 60}, **overrides)
+    """A quick study: DIRECT budget 60 and one random initial theta (BOA's default is 10), unless said."""
+    return preset(name="t", acquisition={"budget": 60}, **{"initial_design": {"n_random": 1}, **overrides})
 
 
 def play(optimizer: Optimizer, episodes: int, seed: int = 0) -> list[np.ndarray]:

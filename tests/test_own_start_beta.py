@@ -111,8 +111,8 @@ def test_episodes_from_one_start_state_get_the_papers_fit() -> None:
 
 @pytest.mark.parametrize(
     "gp, offset",
-    [({}, np.min), ({"mean": "standardized", "prior": "lognormal"}, np.mean)],
-    ids=["default", "standardized-lognormal"],
+    [({"prior": "gamma"}, np.min), ({"mean": "standardized", "prior": "lognormal"}, np.mean)],
+    ids=["worst-gamma", "standardized-lognormal"],
 )
 def test_the_standardized_means_fit_beta_as_the_paper_and_the_gp_to_the_standardized_residual(
     gp, offset

@@ -15,6 +15,7 @@ import pytest
 from scipy import stats
 
 from mboa.bench import paper
+from mboa.client.schema import ALGORITHM_DEFAULTS
 
 
 @pytest.mark.parametrize("task", ["acrobot", "mountain_car", "cartpole", "arm", "pendulum"])
@@ -22,7 +23,8 @@ from mboa.bench import paper
 def test_a_behaviour_method_is_its_algorithm_with_the_behaviour_kernel_and_nothing_else(task, algorithm):
     se = paper.study_spec(task, algorithm, 3, 30).model_dump()
     behaviour = paper.study_spec(task, f"{algorithm}-behaviour", 3, 30).model_dump()
-    assert behaviour["gp"]["kernel"] == "behaviour" and se["gp"]["kernel"] == "se"
+    default_kernel = ALGORITHM_DEFAULTS[algorithm]["gp"]["kernel"]  # se for mboa, matern52_ard for boa
+    assert behaviour["gp"]["kernel"] == "behaviour" and se["gp"]["kernel"] == default_kernel
     assert behaviour["algorithm"] == se["algorithm"] == algorithm
     assert behaviour["name"] == f"{task}-{algorithm}-behaviour-3" and se["name"] == f"{task}-{algorithm}-3"
     assert {k: v for k, v in behaviour.items() if k not in ("gp", "name")} == {
@@ -84,7 +86,8 @@ def test_a_tiny_run_of_boa_with_either_kernel_on_pendulum_through_the_server_and
     for task in ("pendulum",):
         with open(out / f"{task}.csv", newline="") as f:
             rows = list(csv.DictReader(f))
-        for method, kernel in (("boa", "se"), ("boa-behaviour", "behaviour")):
+        boa_kernel = ALGORITHM_DEFAULTS["boa"]["gp"]["kernel"]  # the study spec's default for boa
+        for method, kernel in (("boa", boa_kernel), ("boa-behaviour", "behaviour")):
             mine = [r for r in rows if r["method"] == method]
             assert sorted((int(r["seed"]), int(r["episode"])) for r in mine) == [
                 (s, k) for s in (0, 1) for k in range(1, 5)
@@ -104,6 +107,6 @@ def test_a_tiny_run_of_boa_with_either_kernel_on_pendulum_through_the_server_and
         table = (out / f"{task}.md").read_text()
         assert "| boa | 2 (1) | 4 |" in table and "| boa-behaviour | 2 (1) | 4 |" in table
         assert "boa-behaviour minus boa, the mean return over episodes 1-4 paired by seed:" in table
-        assert "| boa-behaviour | behaviour | 6 |" in table and "| boa | se | 6 |" in table
+        assert "| boa-behaviour | behaviour | 6 |" in table and f"| boa | {boa_kernel} | 6 |" in table
         assert (out / f"{task}.png").stat().st_size > 10_000
         assert not (out / f"{task}_beta.png").exists()  # no MBOA run

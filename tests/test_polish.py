@@ -229,6 +229,7 @@ def black_box_spec(d: int, seed: int = 0, **acquisition) -> StudySpec:
                 "action_high": [1.0],
             },
             "acquisition": {"budget": 100, **acquisition},
+            "initial_design": {"n_random": 1},
         }
     )
 

@@ -11,6 +11,7 @@ import pytest
 from scipy import stats
 from scipy.optimize import minimize
 
+from mboa.client.schema import StudySpec
 from mboa.service.optimizer.gp import (
     LENGTH_SCALE_BOUNDS,
     NOISE_VARIANCE_BOUNDS,
@@ -139,7 +140,10 @@ def test_an_ask_reports_the_hyperparameters_its_fit_left_on_a_bound() -> None:
     X = np.array([[-0.9, 0.8, -0.7], [0.6, -0.5, 0.9], [0.1, 0.2, -0.1]])
     reported = {}
     for prior in ("none", "lognormal"):
-        optimizer = Optimizer(boa_spec(3, 0, prior=prior))
+        spec = boa_spec(3, 0, "se", prior=prior)
+        optimizer = Optimizer(
+            StudySpec.model_validate({**spec.model_dump(), "initial_design": {"n_random": 1}})
+        )
         for theta, value in zip(X, [-1.2, 1.3, -0.1], strict=True):
             optimizer.observe(theta, value)
         reported[prior] = optimizer.ask().info.hyperparameters

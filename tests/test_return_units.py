@@ -29,6 +29,7 @@ def black_box_spec(seed: int, gp: dict | None = None) -> StudySpec:
             "seed": seed,
             "gp": gp or {},
             "acquisition": {"budget": 150},
+            "initial_design": {"n_random": 1},
             "policy": {
                 "family": "linear_gaussian",
                 "observation_size": 3,

@@ -67,7 +67,15 @@ def test_one_worker_gets_the_same_thetas_and_returns_over_zenoh_as_over_http(ser
 
 def test_processes_run_parallel_workers_with_their_own_ids_and_seeds(zenoh_server):
     with Client(zenoh_server.url) as client:
-        client.create_study(preset(name="pole", algorithm="boa", acquisition={"budget": 60}, max_trials=6))
+        client.create_study(
+            preset(
+                name="pole",
+                algorithm="boa",
+                acquisition={"budget": 60},
+                max_trials=6,
+                initial_design={"n_random": 1},
+            )
+        )
     run = subprocess.run(
         worker("--task", "cartpole", "--study", "pole", "--zenoh", zenoh_server.zenoh_endpoint)
         + ["--worker-id", "rig", "--processes", "2", "--seed", "3"],
@@ -101,7 +109,9 @@ def test_the_exit_status_of_processes_reflects_a_failed_worker(zenoh_server):
 @pytest.mark.parametrize("stop", [signal.SIGTERM, signal.SIGINT])
 def test_sigterm_or_ctrl_c_stops_every_process_and_gives_their_trials_back(zenoh_server, stop):
     with Client(zenoh_server.url) as client:
-        client.create_study(preset(name="pole", algorithm="boa", acquisition={"budget": 60}))
+        client.create_study(
+            preset(name="pole", algorithm="boa", acquisition={"budget": 60}, initial_design={"n_random": 1})
+        )
     process = cartpole_worker(zenoh_server, "pole", processes=2)
     seen: set[str] = set()
     deadline = time.monotonic() + 120
@@ -134,7 +144,7 @@ def test_a_worker_stopped_while_asking_gives_back_the_trial_its_ask_created(zeno
     by freezing the server's compute processes (SIGSTOP) as soon as the worker has told its first episode
     and asks again, and they are let go 1 s after the worker's Ctrl-C."""
     with Client(zenoh_server.url) as client:
-        client.create_study(preset(name="slow", algorithm="boa"))
+        client.create_study(preset(name="slow", algorithm="boa", initial_design={"n_random": 1}))
     process = cartpole_worker(zenoh_server, "slow", processes=1)
     computing = psutil.Process(zenoh_server.process.pid).children(recursive=True)
     assert computing, "the server should compute asks in processes of its own"

@@ -241,9 +241,9 @@ def model_diagnostics(
     model_returns: Sequence[tuple[float | None, float]],
     recent_betas: Sequence[float | None],
     thetas: Sequence[np.ndarray] | None = None,
+    gp_at_bounds: Sequence[str] = (),
     *,
     folds: int = DEFAULT_FOLDS,
-    gp_at_bounds: Sequence[str] = (),
 ) -> ModelDiagnostics:
     """The diagnostics of a study's model: one-step errors, the correlation of m with the returns, beta.
 
@@ -327,8 +327,8 @@ def model_diagnostics(
         warnings.append(
             "the GP fit of the last ask (eq. 15) sits on a bound of its box ("
             + ", ".join(gp_at_bounds)
-            + "): the box limits the fit there, not the returns; gp.prior (lognormal by default, none for "
-            "the paper's maximum likelihood) keeps a fit inside unless the returns pull it out"
+            + "): the box limits the fit there, not the returns; a gp.prior (gamma, BOA's default) keeps a fit "
+            "inside unless the returns pull it out (none, MBOA's default, is the paper's maximum likelihood)"
         )
     reward_rmse = None
     if errors is not None and errors.reward_rmse is not None and np.isfinite(errors.reward_rmse):

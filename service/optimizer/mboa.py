@@ -147,9 +147,10 @@ def gp_restarts(restarts: int | None, n: int) -> int:
 #: Above this many completed trials the GP's hyperparameters are fitted to this many of them, drawn from
 #: the data version's generator (gp.fit_gp's subset: the subset-of-data estimate), and the posterior is
 #: conditioned on all. Each likelihood evaluation is a Cholesky factor of the fitted points, so the fit at 400
-#: trials costs about 1/64 of the full one; hyperparameters change slowly with n once there are a hundred
-#: points, and the subset is drawn anew for each data version. BOA's ask at 200-400 trials was three times
-#: as fast as a fresh Optuna GPSampler's at most before it (docs/results/peers_latency.md).
+#: trials costs about 1/64 of the full one, and the subset is drawn anew for each data version. Why: with
+#: the full fit, BOA's ask with the matern52_ard kernel at 200-400 trials of Levy-8 and Hartmann-6 was only
+#: 2.7-3.5 times as fast as a fresh Optuna GPSampler's, the fit most of it (docs/design.md, step 3;
+#: docs/results/peers_latency.md has the ask times with the subset).
 GP_FIT_SUBSET = 100
 
 
@@ -173,7 +174,7 @@ def polish_budget(spec: StudySpec) -> int:
 #: return as BOA's prior mean (De Ath, Fieldsend & Everson, "What do you mean? The role of the mean function
 #: in Bayesian optimisation", GECCO 2020: a pessimistic mean keeps EI near the data, which pays in higher
 #: dimensions) beat the returns' mean on Hartmann-6, Styblinski-Tang-4 and Rosenbrock-4 and lost on Branin
-#: and Levy-8 (docs/results/peers_suite.md, its development table).
+#: and Levy-8 (6 seeds, the se kernel: docs/design.md, step 3).
 STANDARDIZED_MEANS = ("standardized", "worst")
 
 
