@@ -20,6 +20,10 @@ def worker(*args: str) -> list[str]:
     return [sys.executable, "-m", "mboa", "worker", *args]
 
 
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def cartpole_worker(zenoh_server, study: str, processes: int) -> subprocess.Popen:
     """``mboa worker`` on cart-pole over Zenoh with worker id ``rig``, its output piped."""
     command = worker("--task", "cartpole", "--study", study, "--zenoh", zenoh_server.zenoh_endpoint)
@@ -29,6 +33,9 @@ def cartpole_worker(zenoh_server, study: str, processes: int) -> subprocess.Pope
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        # Ctrl-C as a terminal gives it, even where this run was started in the background of a
+        # non-interactive shell, which starts it (and so every child) with SIGINT ignored
+        preexec_fn=_default_sigint,
     )
 
 
